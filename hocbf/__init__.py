@@ -1,0 +1,28 @@
+"""hocbf: learning high-order control barrier functions for safety-critical control."""
+from __future__ import annotations
+
+from .barrier import Barrier
+from .chain import HOCBF, detect_relative_degree
+from .class_k import ClassK, Cubic, FunctionClassK, Linear, Power
+from .controller import Controller
+from .errors import (CheckpointError, ConfigError, HocbfError, InfeasibleError, LogError, NonFiniteError,
+                     RelativeDegreeError, ShapeError, UnknownPluginError)
+from .goal import BoxGoal
+from .jet import Jet
+from .qp import INFEASIBLE, OPTIMAL, QPBackend, QPProblem, QPResult
+from .registry import make, make_barrier, make_controller, make_solver, make_system, plugins, register
+from .residual import Remainder, ResidualModel, ZeroResidual
+from .safety_filter import FilterResult, SafetyFilter
+from .simulate import Trajectory, rk4_step, simulate
+from .system import System
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Barrier", "BoxGoal", "CheckpointError", "ClassK", "ConfigError", "Controller", "Cubic", "FilterResult",
+    "FunctionClassK", "HOCBF", "HocbfError", "INFEASIBLE", "InfeasibleError", "Jet", "Linear", "LogError",
+    "NonFiniteError", "OPTIMAL", "Power", "QPBackend", "QPProblem", "QPResult", "RelativeDegreeError",
+    "Remainder", "ResidualModel", "SafetyFilter", "ShapeError", "System", "Trajectory", "UnknownPluginError",
+    "ZeroResidual", "detect_relative_degree", "make", "make_barrier", "make_controller", "make_solver",
+    "make_system", "plugins", "register", "rk4_step", "simulate",
+]

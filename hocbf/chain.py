@@ -1,0 +1,203 @@
+"""`HOCBF`: the high-order CBF chain of a barrier on a system (paper eq. 7-8)."""
+from __future__ import annotations
+
+import warnings
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from . import taylor
+from .barrier import Barrier
+from .class_k import ClassK, Linear, as_class_k
+from .errors import ConfigError, NonFiniteError, RelativeDegreeError, ShapeError
+from .jet import Jet, jet_function, lie_gains
+from .system import System
+
+if TYPE_CHECKING:
+    from .residual import ResidualModel
+
+AlphaLike = ClassK | Callable[[Tensor], Tensor] | str
+
+
+def sample_states(system: System, n: int = 64, seed: int = 0, scale: float = 2.0,
+                  dtype: torch.dtype = torch.float64) -> tuple[Tensor, Tensor]:
+    """Seeded sample states ``(n, state_dim)`` and times ``(n,)`` for checks and detection."""
+    gen = torch.Generator().manual_seed(seed)
+    x = scale * torch.randn(n, system.state_dim, generator=gen, dtype=dtype)
+    t = 5.0 * torch.rand(n, generator=gen, dtype=dtype)
+    return x, t
+
+
+def check_shapes(system: System, barrier: Barrier, x: Tensor, t: Tensor) -> None:
+    """Call the user's ``f``, ``g``, ``h`` once and name the one whose shape is wrong."""
+    B, n, m = x.shape[0], system.state_dim, system.control_dim
+    for what, fn, want in (("f", system.f, (B, n)), ("g", system.g, (B, n, m)), ("h", barrier.h, (B,))):
+        owner = barrier.name if what == "h" else system.name
+        out = fn(x, t)
+        if not isinstance(out, Tensor) or tuple(out.shape) != want:
+            got = tuple(out.shape) if isinstance(out, Tensor) else type(out).__name__
+            raise ShapeError(f"{owner}.{what}(x, t) for x of shape {tuple(x.shape)} returned {got}, "
+                             f"expected {want}")
+
+
+def detect_relative_degree(system: System, barrier: Barrier, x: Tensor, t: Tensor,
+                           tol: float = 1e-8, max_degree: int = 6) -> int:
+    """The first ``j`` with ``L_g L_f^(j-1) h ≠ 0`` on the sample states (above ``tol``)."""
+    gains = lie_gains(system, barrier, max_degree, x, t)
+    nonzero = gains.abs().amax(dim=(0, 2)) > tol
+    if not bool(nonzero.any()):
+        raise RelativeDegreeError(
+            f"{barrier.name} has no relative degree <= {max_degree} on {system.name}: "
+            f"L_g L_f^j h vanishes on every sample state (tolerance {tol})")
+    return int(torch.nonzero(nonzero)[0]) + 1
+
+
+class HOCBF:
+    """A barrier of relative degree ``r`` on a system, with class-K ``alphas`` and ``c_j > 0``.
+
+    ``ψ_0 = h``, ``ψ_j = ψ_{j-1}' + c_j α_j(ψ_{j-1})``; the constraint is ``ψ_r >= 0``,
+    i.e. ``a·u >= b`` with ``a = L_g ψ_{r-1}`` (paper eq. 8).
+
+    Args:
+        alphas: one class-K function per order (or one for all; names such as ``"linear"``).
+        c: the constants ``c_1 … c_r`` (or one for all).
+        relative_degree: overrides the barrier's declared one; else detected on samples.
+        tol: the tolerance of the detection (``|L_g L_f^j h| <= tol`` counts as zero).
+        samples: states and times ``(x, t)`` for the shape check and the detection.
+    """
+
+    def __init__(self, barrier: Barrier, system: System, alphas: AlphaLike | Sequence[AlphaLike] = "linear",
+                 c: float | Sequence[float] = 1.0, *, relative_degree: int | None = None, tol: float = 1e-8,
+                 samples: tuple[Tensor, Tensor] | None = None) -> None:
+        self.barrier, self.system = barrier, system
+        x, t = samples if samples is not None else sample_states(system)
+        check_shapes(system, barrier, x, t)
+        detected = detect_relative_degree(system, barrier, x, t, tol)
+        declared = relative_degree if relative_degree is not None else barrier.relative_degree
+        if declared is not None and declared != detected:
+            raise RelativeDegreeError(
+                f"{barrier.name} declares relative degree {declared} on {system.name}, but "
+                f"L_g L_f^{detected - 1} h is not zero on sample states (detected {detected}); "
+                "fix the declaration or the barrier")
+        r = self.relative_degree = detected
+        self.alphas = [as_class_k(a) for a in _per_order(alphas, r, "alphas")]
+        self.c = [float(v) for v in _per_order(c, r, "c")]
+        bad = [v for v in self.c if not v > 0]
+        if bad:
+            raise ConfigError(f"HOCBF constants c_j must be > 0, got c = {self.c}")
+        self.K: list[float] | None = None
+        self._jet = jet_function(system, barrier, r)
+
+    @classmethod
+    def exponential(cls, barrier: Barrier, system: System, K: Sequence[float], **kwargs) -> HOCBF:
+        """The ECBF ``h^(r) + k_{r-1} h^(r-1) + … + k_0 h >= 0`` as a linear chain.
+
+        ``c_j`` are the negated roots of ``s^r + k_{r-1}s^{r-1} + … + k_0`` (largest first);
+        ``K`` must be Hurwitz with real roots.
+        """
+        K = [float(k) for k in K]
+        roots = np.roots([1.0, *reversed(K)])
+        if not np.all(roots.real < 0):
+            raise ConfigError(f"ECBF gain K = {K} is not Hurwitz: s^{len(K)} + ... has roots {roots.tolist()}")
+        if np.any(np.abs(roots.imag) > 1e-9 * np.maximum(1, np.abs(roots))):
+            raise ConfigError(f"ECBF gain K = {K} has complex poles {roots.tolist()}; the HOCBF chain "
+                              "needs real ones: take K from a product (s + p_1)…(s + p_r), p_j > 0")
+        c = sorted((-roots.real).tolist(), reverse=True)
+        self = cls(barrier, system, alphas=Linear(), c=c, **kwargs)
+        if self.relative_degree != len(K):
+            raise ConfigError(f"ECBF gain K has {len(K)} entries but {barrier.name} has relative degree "
+                              f"{self.relative_degree} on {system.name}")
+        self.K = K
+        return self
+
+    @classmethod
+    def for_initial_set(cls, barrier: Barrier, system: System, alphas: AlphaLike | Sequence[AlphaLike],
+                        x0: Tensor, margin: float = 0.1, t0: float = 0.0,
+                        controller: Callable[[Tensor, Tensor], Tensor] | None = None, **kwargs) -> HOCBF:
+        """Constants ``c_j`` so that every start ``x0: (B, n)`` lies in ``∩ Int(C_j)`` (Proposition 1).
+
+        Recursively ``c_j = max(0, max_x0 −ψ'_{j-1}/α_j(ψ_{j-1})) + margin``; ``c_r`` does the same
+        for the top constraint under ``controller`` (``u = 0`` if none).
+        """
+        probe = cls(barrier, system, alphas, c=1.0, **kwargs)
+        r, t = probe.relative_degree, torch.full((x0.shape[0],), float(t0), dtype=x0.dtype)
+        jet = probe.jet(x0, t)
+        if not bool((jet.values[:, 0] > 0).all()):
+            raise ConfigError(f"for_initial_set: {int((jet.values[:, 0] <= 0).sum())} start(s) are not in "
+                              f"Int(C_1) (h <= 0 for {barrier.name})")
+        u = controller(x0, t) if controller is not None else torch.zeros(x0.shape[0], system.control_dim, dtype=x0.dtype)
+        h_series = taylor.from_derivatives([*jet.values.unbind(1), jet.top(u)])
+        psi, c = h_series, []
+        for j in range(r):
+            value, rate = psi[0], psi[1]
+            ratio = -rate / probe.alphas[j](value)
+            c.append(max(0.0, float(ratio.max())) + margin)
+            psi = _chain_step(psi, probe.alphas[j], c[-1])
+        probe.c = c
+        return probe
+
+    def jet(self, x: Tensor, t: Tensor) -> Jet:
+        """The nominal jet of ``h`` at ``x: (B, n)``, ``t: (B,)``."""
+        return self._jet(x, t)
+
+    def psi(self, x: Tensor, t: Tensor, residual: ResidualModel | None = None) -> Tensor:
+        """All ``ψ_0 … ψ_{r-1}``: ``(B, r)``."""
+        jet = self._corrected(self.jet(x, t), x, t, residual)[0]
+        psi, out = taylor.from_derivatives(list(jet.values.unbind(1))), []
+        for j in range(self.relative_degree):
+            out.append(psi[0])
+            if j < self.relative_degree - 1:
+                psi = _chain_step(psi, self.alphas[j], self.c[j])
+        return torch.stack(out, dim=1)
+
+    def constraint(self, x: Tensor, t: Tensor, residual: ResidualModel | None = None) -> tuple[Tensor, Tensor]:
+        """The row ``a·u >= b``: ``a: (B, m)``, ``b: (B,)`` (a residual corrects the jet)."""
+        return self.constraint_from_jet(*self._corrected(self.jet(x, t), x, t, residual), x=x)
+
+    def constraint_from_jet(self, jet: Jet, margin: Tensor | None = None, x: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``(a, b)`` from a (possibly corrected) jet; ``margin: (B,)`` tightens ``b``."""
+        series = taylor.from_derivatives([*jet.values.unbind(1), jet.drift])
+        for j in range(self.relative_degree):
+            series = _chain_step(series, self.alphas[j], self.c[j])
+        a, b = jet.gain, -series[0]
+        if margin is not None:
+            b = b + margin
+        if not (bool(torch.isfinite(a).all()) and bool(torch.isfinite(b).all())):
+            self._raise_non_finite(jet, x)
+        return a, b
+
+    def _corrected(self, jet: Jet, x: Tensor, t: Tensor, residual: ResidualModel | None) -> tuple[Jet, Tensor | None]:
+        if residual is None:
+            return jet, None
+        rem = residual(x, t)
+        return jet.corrected(rem.delta, rem.sigma), rem.margin
+
+    def _raise_non_finite(self, jet: Jet, x: Tensor | None) -> None:
+        bad = ~(torch.isfinite(jet.values).all(1) & torch.isfinite(jet.drift) & torch.isfinite(jet.gain).all(1))
+        where = "the class-K functions or the residual" if not bool(bad.any()) else (
+            f"the Lie derivatives of {self.barrier.name} along {self.system.name} (f, g or h)")
+        idx = int(torch.nonzero(bad)[0]) if bool(bad.any()) else None
+        state = f" at state {x[idx].tolist()}" if (x is not None and idx is not None) else ""
+        raise NonFiniteError(f"HOCBF constraint of {self.barrier.name} is NaN/inf{state}: it comes from {where}")
+
+    def __repr__(self) -> str:
+        kind = f"K={self.K}" if self.K is not None else f"alphas={self.alphas}, c={self.c}"
+        return f"HOCBF({self.barrier.name} on {self.system.name}, r={self.relative_degree}, {kind})"
+
+
+def _chain_step(psi: taylor.Series, alpha: ClassK, c: float) -> taylor.Series:
+    """``ψ_j = ψ_{j-1}' + c α(ψ_{j-1})`` on series (one order shorter)."""
+    comp = taylor.compose(alpha.derivative, psi[:-1])
+    return [d + c * a for d, a in zip(taylor.derivative(psi), comp)]
+
+
+def _per_order(value, r: int, name: str) -> list:
+    if isinstance(value, (str, ClassK)) or callable(value) or np.isscalar(value):
+        return [value] * r
+    value = list(value)
+    if len(value) != r:
+        raise ConfigError(f"HOCBF {name} needs {r} entries (relative degree {r}), got {len(value)}")
+    return value

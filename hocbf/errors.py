@@ -1,0 +1,41 @@
+"""Error types: every failure hocbf raises is a `HocbfError` that names what to fix."""
+from __future__ import annotations
+
+
+class HocbfError(Exception):
+    """Base class of every error hocbf raises on purpose."""
+
+
+class ConfigError(HocbfError, ValueError):
+    """A bad setting: an unknown name, a wrong type or an out-of-range value."""
+
+
+class UnknownPluginError(ConfigError, KeyError):
+    """A plugin name that no entry point or `register` call provides."""
+
+    def __str__(self) -> str:  # KeyError would repr() the message
+        return str(self.args[0]) if self.args else ""
+
+
+class ShapeError(HocbfError, ValueError):
+    """A user function returned a tensor of the wrong shape."""
+
+
+class NonFiniteError(HocbfError, FloatingPointError):
+    """A NaN or inf appeared in a model, a barrier, a constraint or a QP."""
+
+
+class RelativeDegreeError(HocbfError, ValueError):
+    """The declared relative degree disagrees with the detected one, or none was found."""
+
+
+class InfeasibleError(HocbfError, RuntimeError):
+    """A safety-filter QP has no solution and the policy is ``raise``."""
+
+
+class CheckpointError(HocbfError, ValueError):
+    """A checkpoint that is truncated, foreign, or made for another system or barrier."""
+
+
+class LogError(ConfigError):
+    """A malformed robot log (missing columns, non-monotone time, NaN)."""

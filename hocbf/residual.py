@@ -1,0 +1,56 @@
+"""`ResidualModel`: a learned remainder of the barrier's derivatives (paper section III).
+
+``h^(m) = ĥ^(m) + Δ_m`` for ``m < r`` and ``h^(r) = ĥ^(r) + Δ_r + Σ_r u``.
+"""
+from __future__ import annotations
+
+from abc import abstractmethod
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import Tensor, nn
+
+from .errors import ConfigError
+
+Orders = Literal["top", "all"]
+ORDERS = ("top", "all")
+
+
+@dataclass
+class Remainder:
+    """``delta: (B, r)`` = ``Δ_1 … Δ_r`` (zeros where not corrected), ``sigma: (B, m)`` = ``Σ_r``,
+    ``margin: (B,)`` tightens the constraint ``a·u >= b + margin`` (``None``: no margin)."""
+
+    delta: Tensor
+    sigma: Tensor
+    margin: Tensor | None = None
+
+
+class ResidualModel(nn.Module):
+    """``(x: (B, n), t: (B,)) → Remainder`` for one barrier of relative degree ``r``.
+
+    ``orders="top"`` corrects ``h^(r)`` only (the paper), ``"all"`` also ``h' … h^(r-1)``.
+    """
+
+    def __init__(self, relative_degree: int, control_dim: int, orders: Orders = "all") -> None:
+        super().__init__()
+        if orders not in ORDERS:
+            raise ConfigError(f"residual orders must be one of {ORDERS}, got {orders!r}")
+        if relative_degree < 1 or control_dim < 1:
+            raise ConfigError(f"residual needs relative_degree >= 1 and control_dim >= 1, got "
+                              f"{relative_degree}, {control_dim}")
+        self.relative_degree, self.control_dim, self.orders = relative_degree, control_dim, orders
+
+    @abstractmethod
+    def forward(self, x: Tensor, t: Tensor) -> Remainder:
+        """The remainder at ``x: (B, n)``, ``t: (B,)``."""
+
+
+class ZeroResidual(ResidualModel):
+    """The zero remainder: the filter with it is the nominal filter, exactly."""
+
+    def forward(self, x: Tensor, t: Tensor) -> Remainder:
+        B = x.shape[0]
+        return Remainder(torch.zeros(B, self.relative_degree, dtype=x.dtype, device=x.device),
+                         torch.zeros(B, self.control_dim, dtype=x.dtype, device=x.device))

@@ -1,0 +1,1 @@
+"""The built-in hocbf plugins, registered through entry points only."""

@@ -1,0 +1,52 @@
+"""Nominal go-to-goal controllers: a heading controller for the unicycle, PD for the double integrator."""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import torch
+from torch import Tensor
+
+from hocbf import ConfigError, Controller, System
+
+
+def wrap(angle: Tensor) -> Tensor:
+    """Angles wrapped to ``[−π, π)``."""
+    return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
+
+
+class HeadingController(Controller):
+    """``ω = (L/r)·k·wrap(atan2(gy − y, gx − x) − θ)`` from the (nominal) unicycle's ``r`` and ``L``."""
+
+    def __init__(self, system: System, goal: Sequence[float] = (2.5, 2.5), k: float = 0.5) -> None:
+        self.goal = torch.as_tensor(goal, dtype=torch.float64)
+        self.gain = float(system.L) / float(system.r) * float(k)
+
+    def __call__(self, x: Tensor, t: Tensor) -> Tensor:
+        goal = self.goal.to(x)
+        bearing = torch.atan2(goal[1] - x[:, 1], goal[0] - x[:, 0])
+        return (self.gain * wrap(bearing - x[:, 2])).unsqueeze(-1)
+
+
+class PDController(Controller):
+    """``a = mass·(kp (goal − p) − kd v)`` for the double integrator."""
+
+    def __init__(self, system: System, goal: Sequence[float] = (2.5, 2.5), kp: float = 0.5, kd: float = 1.0) -> None:
+        self.goal = torch.as_tensor(goal, dtype=torch.float64)
+        self.mass, self.kp, self.kd = float(system.mass), float(kp), float(kd)
+
+    def __call__(self, x: Tensor, t: Tensor) -> Tensor:
+        return self.mass * (self.kp * (self.goal.to(x) - x[:, :2]) - self.kd * x[:, 2:])
+
+
+def GoToGoal(system: System, goal: Sequence[float] = (2.5, 2.5), **gains: float) -> Controller:
+    """The go-to-goal controller that fits ``system`` (the unicycle or the double integrator)."""
+    from .double_integrator import DoubleIntegrator
+    from .unicycle import Unicycle
+
+    if isinstance(system, Unicycle):
+        return HeadingController(system, goal, **gains)
+    if isinstance(system, DoubleIntegrator):
+        return PDController(system, goal, **gains)
+    raise ConfigError(f"go-to-goal knows the unicycle and the double integrator, not {type(system).__name__}; "
+                      "write a Controller plugin for it")
