@@ -89,6 +89,7 @@ class HOCBF:
         if bad:
             raise ConfigError(f"HOCBF constants c_j must be > 0, got c = {self.c}")
         self.K: list[float] | None = None
+        self._complex_poles = False
         self._jet = jet_function(system, barrier, r)
 
     @classmethod
@@ -96,21 +97,21 @@ class HOCBF:
         """The ECBF ``h^(r) + k_{r-1} h^(r-1) + … + k_0 h >= 0`` as a linear chain.
 
         ``c_j`` are the negated roots of ``s^r + k_{r-1}s^{r-1} + … + k_0`` (largest first);
-        ``K`` must be Hurwitz with real roots.
+        ``K`` must be Hurwitz; with complex poles the ECBF row is used as is (no real ``ψ_j``).
         """
         K = [float(k) for k in K]
         roots = np.roots([1.0, *reversed(K)])
         if not np.all(roots.real < 0):
             raise ConfigError(f"ECBF gain K = {K} is not Hurwitz: s^{len(K)} + ... has roots {roots.tolist()}")
-        if np.any(np.abs(roots.imag) > 1e-9 * np.maximum(1, np.abs(roots))):
-            raise ConfigError(f"ECBF gain K = {K} has complex poles {roots.tolist()}; the HOCBF chain "
-                              "needs real ones: take K from a product (s + p_1)…(s + p_r), p_j > 0")
+        # repeated real poles come back from np.roots with tiny imaginary parts
+        complex_poles = bool(np.any(np.abs(roots.imag) > 1e-6 * np.maximum(1, np.abs(roots))))
         c = sorted((-roots.real).tolist(), reverse=True)
         self = cls(barrier, system, alphas=Linear(), c=c, **kwargs)
         if self.relative_degree != len(K):
             raise ConfigError(f"ECBF gain K has {len(K)} entries but {barrier.name} has relative degree "
                               f"{self.relative_degree} on {system.name}")
         self.K = K
+        self._complex_poles = complex_poles
         return self
 
     @classmethod
@@ -145,6 +146,8 @@ class HOCBF:
 
     def psi(self, x: Tensor, t: Tensor, residual: ResidualModel | None = None) -> Tensor:
         """All ``ψ_0 … ψ_{r-1}``: ``(B, r)``."""
+        if self._complex_poles:
+            raise ConfigError(f"{self}: ECBF gains with complex poles define no real HOCBF sets psi_j")
         jet = self._corrected(self.jet(x, t), x, t, residual)[0]
         psi, out = taylor.from_derivatives(list(jet.values.unbind(1))), []
         for j in range(self.relative_degree):
@@ -159,10 +162,14 @@ class HOCBF:
 
     def constraint_from_jet(self, jet: Jet, margin: Tensor | None = None, x: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """``(a, b)`` from a (possibly corrected) jet; ``margin: (B,)`` tightens ``b``."""
-        series = taylor.from_derivatives([*jet.values.unbind(1), jet.drift])
-        for j in range(self.relative_degree):
-            series = _chain_step(series, self.alphas[j], self.c[j])
-        a, b = jet.gain, -series[0]
+        if self._complex_poles:  # the ECBF row itself: h^(r) + Σ k_j h^(j) >= 0
+            b = -(jet.drift + jet.values @ torch.as_tensor(self.K, dtype=jet.values.dtype))
+        else:
+            series = taylor.from_derivatives([*jet.values.unbind(1), jet.drift])
+            for j in range(self.relative_degree):
+                series = _chain_step(series, self.alphas[j], self.c[j])
+            b = -series[0]
+        a = jet.gain
         if margin is not None:
             b = b + margin
         if not (bool(torch.isfinite(a).all()) and bool(torch.isfinite(b).all())):

@@ -29,6 +29,13 @@ class System(ABC):
     defaults: ClassVar[dict[str, float]] = {}
     control_bounds: Bounds | None = None
 
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        clash = sorted(name for name in cls.__dict__.get("defaults", {}) if hasattr(System, name))
+        if clash:
+            raise ConfigError(f"{cls.__name__} parameter name(s) {clash} shadow System attributes "
+                              "(f, g, params, ...); rename them, e.g. 'gravity' for 'g'")
+
     def __init__(self, *, control_bounds: Bounds | None | str = "default", **params: float) -> None:
         unknown = sorted(set(params) - set(self.defaults))
         if unknown:

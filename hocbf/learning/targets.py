@@ -1,0 +1,156 @@
+"""Targets ``h^(1) … h^(r)`` by numerical differentiation of sampled ``h`` along trajectories.
+
+Both methods fit a polynomial in time to the samples around ``t_k`` and read its
+derivatives at ``t_k``: ``"central"`` interpolates the smallest symmetric stencil
+(``h' = (h_{k+1} − h_{k−1})/2Δ``, ``h'' = (h_{k+1} − 2h_k + h_{k−1})/Δ²`` for ``r = 2``),
+``"savgol"`` (Savitzky–Golay) fits a lower-degree polynomial to a wider window by least squares.
+Times may be non-uniform (a robot's log); a uniform grid computes the weights once.
+
+Under zero-order hold ``h^(r)`` jumps with ``u``, so the ``h^(r)`` estimate at ``t_k`` is an
+average of ``drift + gain·u`` over the stencil: it is paired with the same average of the
+controls (its Peano kernel), e.g. ``(u_{k−1} + u_k)/2`` for the second central difference.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from hocbf.errors import ConfigError
+
+Method = Literal["central", "savgol"]
+METHODS = ("central", "savgol")
+
+
+@dataclass(frozen=True)
+class Differentiator:
+    """How targets are differentiated.
+
+    Args:
+        method: ``"central"`` (interpolating stencil, the default) or ``"savgol"``.
+        step: the spacing of the stencil in samples (``h_{k±step}``, …).
+        window: Savitzky–Golay half-width in stencil points (``2·window + 1`` points);
+            ``None``: ``ceil(r/2) + 2``. Ignored by ``"central"`` (half-width ``ceil(r/2)``).
+        degree: Savitzky–Golay polynomial degree (``>= r``); ``None``: ``r + 1``.
+    """
+
+    method: Method = "central"
+    step: int = 1
+    window: int | None = None
+    degree: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.method not in METHODS:
+            raise ConfigError(f"differentiation method must be one of {METHODS}, got {self.method!r}")
+        if int(self.step) != self.step or self.step < 1:
+            raise ConfigError(f"differentiation step must be an integer >= 1 (samples), got {self.step!r}")
+        if self.window is not None and (int(self.window) != self.window or self.window < 1):
+            raise ConfigError(f"savgol window (half-width) must be an integer >= 1, got {self.window!r}")
+
+    def half_width(self, r: int) -> int:
+        """Stencil half-width in stencil points for order ``r``."""
+        if self.method == "central":
+            return math.ceil(r / 2)
+        return self.window if self.window is not None else math.ceil(r / 2) + 2
+
+    def poly_degree(self, r: int) -> int:
+        """The degree of the fitted polynomial for order ``r``."""
+        points = 2 * self.half_width(r) + 1
+        if self.method == "central":
+            return points - 1
+        degree = self.degree if self.degree is not None else r + 1
+        degree = min(degree, points - 1)
+        if degree < r:
+            raise ConfigError(f"savgol needs degree >= r = {r} and a window of more than r points; got degree "
+                              f"{self.degree}, window half-width {self.half_width(r)}")
+        return degree
+
+    def reach(self, r: int) -> int:
+        """How many samples the stencil reaches on each side of ``t_k``."""
+        return self.half_width(r) * self.step
+
+
+@dataclass
+class Targets:
+    """Measured derivatives on the interior samples of a batch of trajectories.
+
+    ``state, step: (N,)`` index the sample (trajectory ``state`` of the batch, time index
+    ``step``); ``derivs: (N, r)`` = ``h^(1) … h^(r)``; ``u: (N, m)`` the control paired with
+    ``h^(r)``; ``h: (N,)`` the sampled value itself.
+    """
+
+    state: np.ndarray
+    step: np.ndarray
+    derivs: np.ndarray
+    u: np.ndarray
+    h: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.step)
+
+
+def stencil_weights(offsets: np.ndarray, r: int, degree: int) -> np.ndarray:
+    """Weights ``(..., r, P)`` that map samples at time ``offsets: (..., P)`` (from ``t_k``) to ``h^(1..r)(t_k)``."""
+    scale = np.abs(offsets).max(axis=-1, keepdims=True)  # conditioning: fit in τ/scale
+    tau = offsets / scale
+    q = np.arange(degree + 1)
+    V = tau[..., :, None] ** q / np.array([math.factorial(int(i)) for i in q])
+    coef = np.linalg.pinv(V)  # (..., degree+1, P): the fitted p^(q)(0)·scale^q
+    return coef[..., 1 : r + 1, :] / scale[..., None] ** np.arange(1, r + 1)[:, None]
+
+
+def control_weights(weights: np.ndarray, offsets: np.ndarray, edges: np.ndarray, r: int) -> np.ndarray:
+    """How much each held control contributes to the ``h^(r)`` estimate: ``(..., E-1)``.
+
+    ``weights: (..., P)`` is the ``h^(r)`` row of `stencil_weights` at ``offsets: (..., P)``;
+    ``edges: (..., E)`` are the sample times bounding the zero-order-hold intervals. The estimate
+    is ``∫ h^(r)(τ) K(τ) dτ`` with the Peano kernel ``K(τ) = Σ_j w_j (τ_j − τ)_+^(r−1)/(r−1)!``,
+    so interval ``[e_i, e_{i+1}]`` weighs ``Σ_j w_j ((τ_j − e_i)_+^r − (τ_j − e_{i+1})_+^r)/r!``.
+    """
+    ramp = np.clip(offsets[..., None, :] - edges[..., :, None], 0.0, None) ** r / math.factorial(r)  # (..., E, P)
+    cumulative = (ramp * weights[..., None, :]).sum(-1)  # (..., E)
+    return cumulative[..., :-1] - cumulative[..., 1:]
+
+
+def differentiate(h: np.ndarray, times: np.ndarray, u: np.ndarray, lengths: np.ndarray, r: int,
+                  diff: Differentiator | None = None) -> Targets:
+    """Targets on every interior sample of each trajectory's active part.
+
+    ``h: (B, T+1)`` sampled barrier values; ``times: (T+1,)`` shared or ``(B, T+1)`` per
+    trajectory; ``u: (B, T, m)`` held controls (``u[:, k]`` on ``[t_k, t_{k+1}]``);
+    ``lengths: (B,)`` active steps per trajectory (samples ``0 … lengths[b]`` are used).
+    """
+    diff = diff or Differentiator()
+    h, u = np.asarray(h, dtype=np.float64), np.asarray(u, dtype=np.float64)
+    times, lengths = np.asarray(times, dtype=np.float64), np.asarray(lengths, dtype=np.int64)
+    B, T1 = h.shape
+    s, w = diff.step, diff.half_width(r)
+    reach = w * s
+    degree = diff.poly_degree(r)
+    if r < 1:
+        raise ConfigError(f"relative degree must be >= 1, got {r}")
+    steps = np.arange(reach, T1 - reach)
+    valid = steps[None, :] <= (lengths[:, None] - reach)  # (B, K): the stencil lies in the active part
+    state, col = np.nonzero(valid)
+    step = steps[col]
+    if len(step) == 0:
+        return Targets(state=state, step=step, derivs=np.zeros((0, r)), u=np.zeros((0, u.shape[-1])), h=np.zeros(0))
+    window = np.arange(-reach, reach + 1)  # every sample the stencil spans (edges of the held intervals)
+    points = window[::s]  # the stencil's own samples
+    if times.ndim == 1:
+        t_window = times[steps[:1, None] + window] - times[steps[:1, None]]  # uniform grid: one set of weights
+        uniform = np.allclose(times[steps[:, None] + window] - times[steps][:, None], t_window, rtol=1e-9,
+                              atol=1e-12 * max(1.0, float(np.abs(times).max())))
+        t_window = t_window if uniform else times[step[:, None] + window] - times[step][:, None]
+    else:
+        t_window = times[state[:, None], step[:, None] + window] - times[state, step][:, None]
+    t_points = t_window[..., ::s]
+    W = stencil_weights(t_points, r, degree)  # (1 or N, r, P)
+    samples = h[state[:, None], step[:, None] + points]  # (N, P)
+    derivs = np.einsum("nrp,np->nr", np.broadcast_to(W, (len(step), *W.shape[1:])), samples)
+    omega = control_weights(W[:, r - 1], t_points, t_window, r)  # (1 or N, 2·reach)
+    held = u[state[:, None], step[:, None] + window[:-1]]  # (N, 2·reach, m)
+    u_paired = np.einsum("ni,nim->nm", np.broadcast_to(omega, held.shape[:2]), held)
+    return Targets(state=state, step=step, derivs=derivs, u=u_paired, h=h[state, step])

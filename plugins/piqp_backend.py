@@ -1,0 +1,101 @@
+"""The safety-filter QP solved state by state with PIQP's dense interior-point solver."""
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import piqp
+import torch
+from torch import Tensor
+
+from hocbf.errors import ConfigError
+from hocbf.qp import INFEASIBLE, OPTIMAL, Policy, QPBackend, QPProblem, QPResult
+
+#: tighter than PIQP's own defaults, which stop with errors of about 1e-6 in ``u`` on
+#: near-degenerate QPs (a constraint almost parallel to a box face)
+DEFAULT_SETTINGS: dict[str, Any] = {
+    "eps_abs": 1e-10,
+    "eps_rel": 1e-11,
+    "eps_duality_gap_abs": 1e-12,
+    "eps_duality_gap_rel": 1e-13,
+}
+
+Key = tuple[str, int, int, bool]
+
+
+class PiqpQP(QPBackend):
+    """A `piqp.DenseSolver` per problem structure, set up once, then updated and solved per state.
+
+    Args:
+        **settings: PIQP settings (attributes of ``piqp.DenseSolver().settings``), e.g.
+            ``max_iter=100``; they override `DEFAULT_SETTINGS`.
+    """
+
+    name = "piqp"
+
+    def __init__(self, policy: Policy = "slack", slack_weight: float = 1e6, **settings: Any) -> None:
+        super().__init__(policy, slack_weight)
+        known = {n for n in dir(piqp.DenseSolver().settings) if not n.startswith("_")}
+        unknown = sorted(set(settings) - known)
+        if unknown:
+            raise ConfigError(f"unknown PIQP setting(s) {unknown}; the settings are {sorted(known)}")
+        self.settings = {**DEFAULT_SETTINGS, **settings}
+        self._solvers: dict[Key, piqp.DenseSolver] = {}
+
+    def solve(self, problem: QPProblem) -> QPResult:
+        """``u: (B, m)``, ``status: (B,)``, ``slack: (B, q)``."""
+        k, A, b = _array(problem.u_nom), _array(problem.A), _array(problem.b)
+        (B, q, m), box = A.shape, problem.lb is not None or problem.ub is not None
+        lb, ub = _bound(problem.lb, k, -np.inf), _bound(problem.ub, k, np.inf)
+        u, slack = np.empty((B, m)), np.zeros((B, q))
+        status = np.full(B, OPTIMAL, dtype=np.int64)
+        G = _fortran(A)
+        for i in range(B):
+            box_i = {"x_l": lb[i], "x_u": ub[i]} if box else {}
+            x, solved = self._solve_one(("hard", m, q, box), np.eye(m), c=-k[i], G=G[i], h_l=b[i], **box_i)
+            u[i], status[i] = x, OPTIMAL if solved else INFEASIBLE
+        bad = np.flatnonzero(status == INFEASIBLE)
+        if bad.size:
+            # the relaxed QP in x = [u, s] with A u + s >= b; s >= 0 holds at its optimum unasked
+            P = np.diag(np.r_[np.ones(m), np.full(q, self.slack_weight)])
+            G = _fortran(np.concatenate([A[bad], np.broadcast_to(np.eye(q), (bad.size, q, q))], 2))
+            free = np.full(q, np.inf)
+            for j, i in enumerate(bad):
+                box_i = {"x_l": np.r_[lb[i], -free], "x_u": np.r_[ub[i], free]} if box else {}
+                c = np.r_[-k[i], np.zeros(q)]
+                x, _ = self._solve_one(("relaxed", m, q, box), P, c=c, G=G[j], h_l=b[i], **box_i)
+                u[i], slack[i] = x[:m], np.maximum(x[m:], 0.0)
+        like = problem.u_nom
+        return QPResult(
+            u=torch.from_numpy(u).to(like),
+            status=torch.from_numpy(status).to(like.device),
+            slack=torch.from_numpy(slack).to(like),
+        )
+
+    def _solve_one(self, key: Key, P: np.ndarray, **data: np.ndarray) -> tuple[np.ndarray, bool]:
+        """PIQP's ``x`` and whether it reports the QP solved, from the solver cached for ``key``."""
+        solver = self._solvers.get(key)
+        if solver is None:
+            solver = self._solvers[key] = piqp.DenseSolver()
+            for name, value in self.settings.items():
+                setattr(solver.settings, name, value)
+            solver.setup(P=P, **data)
+        else:
+            solver.update(**data)
+        solved = solver.solve() == piqp.PIQP_SOLVED
+        return solver.result.x.copy(), solved  # result.x is a view of the solver's memory
+
+
+def _array(t: Tensor) -> np.ndarray:
+    """``t`` as a float64 numpy array on the CPU."""
+    return np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())
+
+
+def _bound(bound: Tensor | None, like: np.ndarray, fill: float) -> np.ndarray:
+    """The bound shaped like ``like: (B, m)``; ``fill`` (±inf) where none is given."""
+    return np.full(like.shape, fill) if bound is None else np.broadcast_to(_array(bound), like.shape)
+
+
+def _fortran(M: np.ndarray) -> np.ndarray:
+    """``M: (B, r, n)`` laid out so that each ``M[i]`` is Fortran-ordered, as PIQP's dense API wants."""
+    return np.ascontiguousarray(M.transpose(0, 2, 1)).transpose(0, 2, 1)

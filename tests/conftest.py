@@ -1,0 +1,32 @@
+"""Shared fixtures: float64 seeded states and the paper's unicycle set-up."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+import hocbf
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture
+def rng() -> torch.Generator:
+    return torch.Generator().manual_seed(1234)
+
+
+@pytest.fixture
+def unicycle() -> hocbf.System:
+    return hocbf.make_system("unicycle")
+
+
+@pytest.fixture
+def circle() -> hocbf.Barrier:
+    return hocbf.make_barrier("circle", center=(0.0, 0.0), radius=1.5)
+
+
+def paper_starts(n: int, seed: int = 0, goal=(2.5, 2.5)) -> torch.Tensor:
+    """Starts uniform in [-2.5, -1.5]² heading toward the goal plus N(0, 0.1²): ``(n, 3)``."""
+    g = torch.Generator().manual_seed(seed)
+    p = -2.5 + torch.rand(n, 2, generator=g, dtype=torch.float64)
+    heading = torch.atan2(goal[1] - p[:, 1], goal[0] - p[:, 0]) + 0.1 * torch.randn(n, generator=g, dtype=torch.float64)
+    return torch.cat([p, heading[:, None]], dim=1)
