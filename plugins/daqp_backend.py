@@ -75,11 +75,15 @@ class DaqpQP(QPBackend):
         """DAQP's ``x`` and whether it reports an optimum, from the model cached for ``key``."""
         model = self._models.get(key)
         if model is None:
-            model = self._models[key] = daqp.Model()
+            model = daqp.Model()
             model.settings = self.settings
-            model.setup(H, f, A, upper, lower)
+            flag, _ = model.setup(H, f, A, upper, lower)
+            if flag >= 0:  # a failed setup leaves no usable model
+                self._models[key] = model
         else:
-            model.update(f=f, A=A, bupper=upper, blower=lower)
+            flag = model.update(f=f, A=A, bupper=upper, blower=lower)
+        if flag < 0:  # DAQP's presolve found the QP infeasible
+            return np.full(f.shape, np.nan), False
         x, _, exitflag, _ = model.solve()
         return x, exitflag > 0
 

@@ -1,4 +1,4 @@
-"""The README's Python examples run as written."""
+"""The Python examples of the README and the docs run as written (a page's blocks in order)."""
 from __future__ import annotations
 
 import re
@@ -8,13 +8,16 @@ import pytest
 
 import hocbf
 
-README = Path(__file__).resolve().parents[1] / "README.md"
-BLOCKS = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+ROOT = Path(__file__).resolve().parents[1]
+PAGES = [p for p in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))] if "```python" in p.read_text()]
 
 
-@pytest.mark.parametrize("code", BLOCKS, ids=[f"block{i}" for i in range(len(BLOCKS))])
-def test_readme_block_runs(code):
+@pytest.mark.parametrize("page", PAGES, ids=[p.name for p in PAGES])
+def test_documented_python_runs(page):
+    namespace = {"__name__": "docs"}
     try:
-        exec(compile(code, str(README), "exec"), {"__name__": "readme"})
+        for code in re.findall(r"```python\n(.*?)```", page.read_text(), flags=re.S):
+            exec(compile(code, str(page), "exec"), namespace)
     finally:
-        hocbf.registry.unregister("systems", "pendulum")
+        for name in ("pendulum", "cart"):
+            hocbf.registry.unregister("systems", name)

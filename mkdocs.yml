@@ -1,0 +1,31 @@
+site_name: hocbf
+site_description: Learning high-order control barrier functions for safety-critical control
+repo_url: https://github.com/hocbf/hocbf
+theme:
+  name: material
+  features: [navigation.sections, content.code.copy]
+markdown_extensions:
+  - admonition
+  - tables
+  - toc: {permalink: true}
+  - pymdownx.superfences
+  - pymdownx.arithmatex: {generic: true}
+plugins:
+  - search
+  - mkdocstrings:
+      handlers:
+        python:
+          paths: [., plugins]
+          options: {show_source: false, docstring_style: google, show_root_heading: true, members_order: source}
+nav:
+  - Home: index.md
+  - Install: install.md
+  - Quick start: quickstart.md
+  - Writing a plugin: plugins.md
+  - The math: math.md
+  - Learning the remainder: learning.md
+  - Study files: studies.md
+  - Results: results.md
+  - Performance: performance.md
+  - Scaling out: scaling.md
+  - API: api.md
