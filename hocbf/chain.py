@@ -13,7 +13,7 @@ from . import taylor
 from .barrier import Barrier
 from .class_k import ClassK, Linear, as_class_k
 from .errors import ConfigError, NonFiniteError, RelativeDegreeError, ShapeError
-from .jet import Jet, jet_function, lie_gains
+from .jet import Jet, jet_function, lie_gain
 from .system import System
 
 if TYPE_CHECKING:
@@ -46,13 +46,12 @@ def check_shapes(system: System, barrier: Barrier, x: Tensor, t: Tensor) -> None
 def detect_relative_degree(system: System, barrier: Barrier, x: Tensor, t: Tensor,
                            tol: float = 1e-8, max_degree: int = 6) -> int:
     """The first ``j`` with ``L_g L_f^(j-1) h ≠ 0`` on the sample states (above ``tol``)."""
-    gains = lie_gains(system, barrier, max_degree, x, t)
-    nonzero = gains.abs().amax(dim=(0, 2)) > tol
-    if not bool(nonzero.any()):
-        raise RelativeDegreeError(
-            f"{barrier.name} has no relative degree <= {max_degree} on {system.name}: "
-            f"L_g L_f^j h vanishes on every sample state (tolerance {tol})")
-    return int(torch.nonzero(nonzero)[0]) + 1
+    for j in range(1, max_degree + 1):
+        if float(lie_gain(system, barrier, j, x, t).abs().max()) > tol:
+            return j
+    raise RelativeDegreeError(
+        f"{barrier.name} has no relative degree <= {max_degree} on {system.name}: "
+        f"L_g L_f^j h vanishes on every sample state (tolerance {tol})")
 
 
 class HOCBF:

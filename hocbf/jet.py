@@ -94,12 +94,8 @@ def jet_function(system: System, barrier: Barrier, r: int) -> Callable[[Tensor, 
     return jet
 
 
-def lie_gains(system: System, barrier: Barrier, order: int, x: Tensor, t: Tensor) -> Tensor:
-    """``L_g h^(j)`` for ``j = 0 … order-1`` at ``x: (B, n)``: ``(B, order, m)`` (relative degree test)."""
-    g = per_sample(system.g)
-    rows = []
-    for j in range(1, order + 1):
-        level = levels(system, barrier, j)
-        gx = vmap(grad(lambda x_, t_, lv=level: lv(x_, t_)[-1]))(x, t)
-        rows.append(torch.einsum("bn,bnm->bm", gx, vmap(g)(x, t)))
-    return torch.stack(rows, dim=1)
+def lie_gain(system: System, barrier: Barrier, order: int, x: Tensor, t: Tensor) -> Tensor:
+    """``L_g h^(order-1)`` at ``x: (B, n)``: ``(B, m)`` (the relative-degree test)."""
+    level = levels(system, barrier, order)
+    gx = vmap(grad(lambda x_, t_: level(x_, t_)[-1]))(x, t)
+    return torch.einsum("bn,bnm->bm", gx, vmap(per_sample(system.g))(x, t))
