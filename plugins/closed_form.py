@@ -56,10 +56,10 @@ def _multiplier(k: Tensor, a: Tensor, b: Tensor, lb: Tensor, ub: Tensor, inv_rho
     """
     nonzero = a != 0
     safe_a = torch.where(nonzero, a, 1.0)
-    t_lb, t_ub = (lb - k) / safe_a, (ub - k) / safe_a
-    # component i moves with slope a_i² for λ in [enter_i, leave_i]; never when a_i = 0
-    enter = torch.minimum(t_lb, t_ub).masked_fill(~nonzero, torch.inf)
-    leave = torch.maximum(t_lb, t_ub).masked_fill(~nonzero, torch.inf)
+    # component i moves with slope a_i² for λ in [enter_i, leave_i]: from the bound behind
+    # k + λa to the one ahead of it; never when a_i = 0
+    enter = _crossing(torch.where(a > 0, lb, ub), k, safe_a, -torch.inf).masked_fill(~nonzero, torch.inf)
+    leave = _crossing(torch.where(a > 0, ub, lb), k, safe_a, torch.inf).masked_fill(~nonzero, torch.inf)
     zero = torch.zeros_like(b)[:, None]
     t, _ = torch.sort(torch.cat([zero, enter.clamp_min(0.0), leave.clamp_min(0.0)], dim=1), dim=1)
     finite = torch.isfinite(t)
@@ -75,3 +75,12 @@ def _multiplier(k: Tensor, a: Tensor, b: Tensor, lb: Tensor, ub: Tensor, inv_rho
     t_j, g_j, slope_j = t_safe.gather(1, j)[:, 0], g.gather(1, j)[:, 0], slope.gather(1, j)[:, 0]
     step = torch.where(slope_j > 0, (b - g_j) / torch.where(slope_j > 0, slope_j, 1.0), 0.0)
     return (t_j + step).clamp_min(0.0)
+
+
+def _crossing(bound: Tensor, k: Tensor, a: Tensor, fill: float) -> Tensor:
+    """The ``λ`` at which ``k + λa`` meets ``bound``, ``(B, m)``; ``fill`` for an infinite bound.
+
+    Dividing only finite gaps keeps the gradients finite.
+    """
+    finite = torch.isfinite(bound)
+    return ((torch.where(finite, bound, 0.0) - k) / a).masked_fill(~finite, fill)

@@ -14,6 +14,7 @@ from hocbf.qp import INFEASIBLE, OPTIMAL, Policy, QPBackend, QPProblem, QPResult
 #: DAQP lets an inactive constraint be violated by up to ``primal_tol`` (1e-6 by default)
 DEFAULT_SETTINGS: dict[str, Any] = {"primal_tol": 1e-9}
 
+#: a problem structure: (hard or relaxed, m, q, with bounds)
 Key = tuple[str, int, int, bool]
 
 
@@ -35,7 +36,7 @@ class DaqpQP(QPBackend):
         known = set(daqp.Model().settings)
         unknown = sorted(set(settings) - known)
         if unknown:
-            raise ConfigError(f"unknown DAQP setting(s) {unknown}; the settings are {sorted(known)}")
+            raise ConfigError(f"unknown DAQP setting(s) {unknown}; DAQP has {sorted(known)}")
         self.settings = {**DEFAULT_SETTINGS, **settings}
         self._models: dict[Key, daqp.Model] = {}
 
@@ -44,9 +45,10 @@ class DaqpQP(QPBackend):
         k, A, b = _array(problem.u_nom), _array(problem.A), _array(problem.b)
         (B, q, m), box = A.shape, problem.lb is not None or problem.ub is not None
         lb, ub = _bound(problem.lb, k, -np.inf), _bound(problem.ub, k, np.inf)
-        # bounds: the box (DAQP's simple bounds on the first m variables), then b <= A u
+        free = np.full((B, q), np.inf)
+        # DAQP's bounds: first the simple bounds (on the first variables), then the rows
         lower = np.concatenate([lb, b], 1) if box else b
-        upper = np.concatenate([ub, np.full((B, q), np.inf)], 1) if box else np.full((B, q), np.inf)
+        upper = np.concatenate([ub, free], 1) if box else free
         u, slack = np.empty((B, m)), np.zeros((B, q))
         status = np.full(B, OPTIMAL, dtype=np.int64)
         H = np.eye(m)
@@ -55,12 +57,20 @@ class DaqpQP(QPBackend):
             u[i], status[i] = x, OPTIMAL if solved else INFEASIBLE
         bad = np.flatnonzero(status == INFEASIBLE)
         if bad.size:
-            # the relaxed QP in x = [u, s] with A u + s >= b; s >= 0 holds at its optimum unasked
+            # the relaxed QP in x = [u, s]: the box and s >= 0 as simple bounds, then b <= A u + s
+            n = bad.size
             H = np.diag(np.r_[np.ones(m), np.full(q, self.slack_weight)])
-            A_relaxed = np.concatenate([A, np.broadcast_to(np.eye(q), (B, q, q))], 2)
-            for i in bad:
-                f = np.r_[-k[i], np.zeros(q)]
-                x, _ = self._solve_one(("relaxed", m, q, box), H, f, A_relaxed[i], upper[i], lower[i])
+            f = np.concatenate([-k[bad], np.zeros((n, q))], 1)
+            A_relaxed = np.concatenate([A[bad], np.broadcast_to(np.eye(q), (n, q, q))], 2)
+            lower = np.concatenate([lb[bad], np.zeros((n, q)), b[bad]], 1)
+            upper = np.concatenate([ub[bad], free[bad], free[bad]], 1)
+            for j, i in enumerate(bad):
+                x, solved = self._solve_one(("relaxed", m, q, True), H, f[j], A_relaxed[j], upper[j], lower[j])
+                if not solved:
+                    raise ConfigError(
+                        f"DAQP did not solve the relaxed QP of state {i}, which always has a "
+                        "solution; raise its iter_limit or use solver='piqp'"
+                    )
                 u[i], slack[i] = x[:m], np.maximum(x[m:], 0.0)
         like = problem.u_nom
         return QPResult(
@@ -82,17 +92,19 @@ class DaqpQP(QPBackend):
                 self._models[key] = model
         else:
             flag = model.update(f=f, A=A, bupper=upper, blower=lower)
-        if flag < 0:  # DAQP's presolve found the QP infeasible
+        if flag < 0:  # DAQP's presolve found the QP infeasible (a zero row with b > 0)
             return np.full(f.shape, np.nan), False
         x, _, exitflag, _ = model.solve()
         return x, exitflag > 0
 
 
 def _array(t: Tensor) -> np.ndarray:
-    """``t`` as a float64 numpy array on the CPU."""
+    """``t`` as a C-ordered float64 numpy array on the CPU."""
     return np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())
 
 
 def _bound(bound: Tensor | None, like: np.ndarray, fill: float) -> np.ndarray:
     """The bound shaped like ``like: (B, m)``; ``fill`` (±inf) where none is given."""
-    return np.full(like.shape, fill) if bound is None else np.broadcast_to(_array(bound), like.shape)
+    if bound is None:
+        return np.full(like.shape, fill)
+    return np.broadcast_to(_array(bound), like.shape)

@@ -11,8 +11,8 @@ from torch import Tensor
 from hocbf.errors import ConfigError
 from hocbf.qp import INFEASIBLE, OPTIMAL, Policy, QPBackend, QPProblem, QPResult
 
-#: tighter than PIQP's own defaults, which stop with errors of about 1e-6 in ``u`` on
-#: near-degenerate QPs (a constraint almost parallel to a box face)
+#: tighter than PIQP's own defaults, which stop about 1e-6 off in ``u`` on near-degenerate
+#: QPs (a constraint almost parallel to a box face)
 DEFAULT_SETTINGS: dict[str, Any] = {
     "eps_abs": 1e-10,
     "eps_rel": 1e-11,
@@ -20,6 +20,7 @@ DEFAULT_SETTINGS: dict[str, Any] = {
     "eps_duality_gap_rel": 1e-13,
 }
 
+#: a problem structure: (hard or relaxed, m, q, with bounds)
 Key = tuple[str, int, int, bool]
 
 
@@ -38,7 +39,7 @@ class PiqpQP(QPBackend):
         known = {n for n in dir(piqp.DenseSolver().settings) if not n.startswith("_")}
         unknown = sorted(set(settings) - known)
         if unknown:
-            raise ConfigError(f"unknown PIQP setting(s) {unknown}; the settings are {sorted(known)}")
+            raise ConfigError(f"unknown PIQP setting(s) {unknown}; PIQP has {sorted(known)}")
         self.settings = {**DEFAULT_SETTINGS, **settings}
         self._solvers: dict[Key, piqp.DenseSolver] = {}
 
@@ -49,21 +50,29 @@ class PiqpQP(QPBackend):
         lb, ub = _bound(problem.lb, k, -np.inf), _bound(problem.ub, k, np.inf)
         u, slack = np.empty((B, m)), np.zeros((B, q))
         status = np.full(B, OPTIMAL, dtype=np.int64)
-        G = _fortran(A)
+        P, G = np.eye(m), _fortran(A)
         for i in range(B):
-            box_i = {"x_l": lb[i], "x_u": ub[i]} if box else {}
-            x, solved = self._solve_one(("hard", m, q, box), np.eye(m), c=-k[i], G=G[i], h_l=b[i], **box_i)
+            bounds = {"x_l": lb[i], "x_u": ub[i]} if box else {}
+            x, solved = self._solve_one(("hard", m, q, box), P, c=-k[i], G=G[i], h_l=b[i], **bounds)
             u[i], status[i] = x, OPTIMAL if solved else INFEASIBLE
         bad = np.flatnonzero(status == INFEASIBLE)
         if bad.size:
-            # the relaxed QP in x = [u, s] with A u + s >= b; s >= 0 holds at its optimum unasked
+            # the relaxed QP in x = [u, s]: A u + s >= b, s >= 0 (PIQP may not converge without it)
+            n = bad.size
             P = np.diag(np.r_[np.ones(m), np.full(q, self.slack_weight)])
-            G = _fortran(np.concatenate([A[bad], np.broadcast_to(np.eye(q), (bad.size, q, q))], 2))
-            free = np.full(q, np.inf)
+            c = np.concatenate([-k[bad], np.zeros((n, q))], 1)
+            G = _fortran(np.concatenate([A[bad], np.broadcast_to(np.eye(q), (n, q, q))], 2))
+            x_l = np.concatenate([lb[bad], np.zeros((n, q))], 1)
+            x_u = np.concatenate([ub[bad], np.full((n, q), np.inf)], 1)
             for j, i in enumerate(bad):
-                box_i = {"x_l": np.r_[lb[i], -free], "x_u": np.r_[ub[i], free]} if box else {}
-                c = np.r_[-k[i], np.zeros(q)]
-                x, _ = self._solve_one(("relaxed", m, q, box), P, c=c, G=G[j], h_l=b[i], **box_i)
+                x, solved = self._solve_one(
+                    ("relaxed", m, q, True), P, c=c[j], G=G[j], h_l=b[i], x_l=x_l[j], x_u=x_u[j]
+                )
+                if not solved:
+                    raise ConfigError(
+                        f"PIQP did not solve the relaxed QP of state {i}, which always has a "
+                        "solution; raise its max_iter, loosen eps_abs/eps_rel, or use solver='daqp'"
+                    )
                 u[i], slack[i] = x[:m], np.maximum(x[m:], 0.0)
         like = problem.u_nom
         return QPResult(
@@ -87,15 +96,17 @@ class PiqpQP(QPBackend):
 
 
 def _array(t: Tensor) -> np.ndarray:
-    """``t`` as a float64 numpy array on the CPU."""
+    """``t`` as a C-ordered float64 numpy array on the CPU."""
     return np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())
 
 
 def _bound(bound: Tensor | None, like: np.ndarray, fill: float) -> np.ndarray:
     """The bound shaped like ``like: (B, m)``; ``fill`` (±inf) where none is given."""
-    return np.full(like.shape, fill) if bound is None else np.broadcast_to(_array(bound), like.shape)
+    if bound is None:
+        return np.full(like.shape, fill)
+    return np.broadcast_to(_array(bound), like.shape)
 
 
 def _fortran(M: np.ndarray) -> np.ndarray:
-    """``M: (B, r, n)`` laid out so that each ``M[i]`` is Fortran-ordered, as PIQP's dense API wants."""
+    """``M: (B, r, n)`` laid out so that each ``M[i]`` is Fortran-ordered, as PIQP's dense API takes."""
     return np.ascontiguousarray(M.transpose(0, 2, 1)).transpose(0, 2, 1)

@@ -26,7 +26,11 @@ class QpsolversQP(QPBackend):
     name = "qpsolvers"
 
     def __init__(
-        self, solver: str = "piqp", policy: Policy = "slack", slack_weight: float = 1e6, **solver_options: Any
+        self,
+        solver: str = "piqp",
+        policy: Policy = "slack",
+        slack_weight: float = 1e6,
+        **solver_options: Any,
     ) -> None:
         super().__init__(policy, slack_weight)
         if solver not in qpsolvers.available_solvers:
@@ -41,7 +45,7 @@ class QpsolversQP(QPBackend):
         """``u: (B, m)``, ``status: (B,)``, ``slack: (B, q)``."""
         k, A, b = _array(problem.u_nom), _array(problem.A), _array(problem.b)
         lb, ub = _bound(problem.lb, k), _bound(problem.ub, k)
-        (B, q, m) = A.shape
+        B, q, m = A.shape
         u, slack = np.empty((B, m)), np.zeros((B, q))
         status = np.full(B, OPTIMAL, dtype=np.int64)
         for i in range(B):
@@ -51,11 +55,11 @@ class QpsolversQP(QPBackend):
                 status[i] = INFEASIBLE
             else:
                 u[i] = x
-        # the relaxed QP in x = [u, s] with A u + s >= b; s >= 0 holds at its optimum unasked.
-        # The box goes into G, so that no solver sees an infinite bound for s.
+        # the relaxed QP in x = [u, s]: A u + s >= b, s >= 0; the box goes into G too, so that
+        # no solver sees an infinite bound
         P = np.diag(np.r_[np.ones(m), np.full(q, self.slack_weight)])
         for i in np.flatnonzero(status == INFEASIBLE):
-            G, h = [-np.hstack([A[i], np.eye(q)])], [-b[i]]
+            G, h = [-np.hstack([A[i], np.eye(q)]), -np.eye(q, m + q, m)], [-b[i], np.zeros(q)]
             for bound, sign in ((_row(lb, i), -1.0), (_row(ub, i), 1.0)):
                 if bound is not None:
                     finite = np.isfinite(bound)
@@ -65,7 +69,7 @@ class QpsolversQP(QPBackend):
             if x is None:
                 raise ConfigError(
                     f"qpsolvers' {self.solver!r} found no solution of the relaxed QP of state {i}, "
-                    "which always has one; try another solver or looser solver_options"
+                    "which always has one; try another solver or other solver_options"
                 )
             u[i], slack[i] = x[:m], np.maximum(x[m:], 0.0)
         like = problem.u_nom
@@ -89,7 +93,7 @@ class QpsolversQP(QPBackend):
 
 
 def _array(t: Tensor) -> np.ndarray:
-    """``t`` as a float64 numpy array on the CPU."""
+    """``t`` as a C-ordered float64 numpy array on the CPU."""
     return np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())
 
 
@@ -99,10 +103,13 @@ def _bound(bound: Tensor | None, like: np.ndarray) -> np.ndarray | None:
 
 
 def _row(bound: np.ndarray | None, i: int) -> np.ndarray | None:
+    """Row ``i`` of the bound, or None."""
     return None if bound is None else bound[i]
 
 
-def _violation(x: np.ndarray, A: np.ndarray, b: np.ndarray, lb: np.ndarray | None, ub: np.ndarray | None) -> float:
+def _violation(
+    x: np.ndarray, A: np.ndarray, b: np.ndarray, lb: np.ndarray | None, ub: np.ndarray | None
+) -> float:
     """The largest violation of ``A x >= b`` and of the box by ``x: (m,)``."""
     gaps = [b - A @ x]
     if lb is not None:
