@@ -11,7 +11,8 @@ import hocbf
 from hocbf.qp import OPTIMAL, QPProblem
 
 quadprog = pytest.importorskip("quadprog")
-num = st.floats(-3.0, 3.0, allow_nan=False, allow_infinity=False)
+# rows scaled like 1e-98 make "the" solution ill-posed (any u violates them by ~1e-98): keep entries 0 or >= 1e-3
+num = st.floats(-3.0, 3.0, allow_nan=False, allow_infinity=False).filter(lambda v: v == 0 or abs(v) >= 1e-3)
 
 
 def quadprog_solve(k: np.ndarray, A: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> np.ndarray | None:
