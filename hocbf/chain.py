@@ -161,6 +161,13 @@ class HOCBF:
 
     def constraint_from_jet(self, jet: Jet, margin: Tensor | None = None, x: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """``(a, b)`` from a (possibly corrected) jet; ``margin: (B,)`` tightens ``b``."""
+        a, b = self.row_from_jet(jet, margin)
+        if not (bool(torch.isfinite(a).all()) and bool(torch.isfinite(b).all())):
+            self._raise_non_finite(jet, x)
+        return a, b
+
+    def row_from_jet(self, jet: Jet, margin: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """`constraint_from_jet` without the finiteness check (no data-dependent branch: traceable)."""
         if self._complex_poles:  # the ECBF row itself: h^(r) + Σ k_j h^(j) >= 0
             b = -(jet.drift + jet.values @ torch.as_tensor(self.K, dtype=jet.values.dtype))
         else:
@@ -171,8 +178,6 @@ class HOCBF:
         a = jet.gain
         if margin is not None:
             b = b + margin
-        if not (bool(torch.isfinite(a).all()) and bool(torch.isfinite(b).all())):
-            self._raise_non_finite(jet, x)
         return a, b
 
     def _corrected(self, jet: Jet, x: Tensor, t: Tensor, residual: ResidualModel | None) -> tuple[Jet, Tensor | None]:
@@ -196,7 +201,8 @@ class HOCBF:
 
 def _chain_step(psi: taylor.Series, alpha: ClassK, c: float) -> taylor.Series:
     """``ψ_j = ψ_{j-1}' + c α(ψ_{j-1})`` on series (one order shorter)."""
-    comp = taylor.compose(alpha.derivative, psi[:-1])
+    # α∘p = p for the linear α (the ECBF's): the general composition would only add zeros
+    comp = psi[:-1] if type(alpha) is Linear else taylor.compose(alpha.derivative, psi[:-1])
     return [d + c * a for d, a in zip(taylor.derivative(psi), comp)]
 
 

@@ -40,12 +40,14 @@ class SafetyFilter:
         solver: a `QPBackend` or a registered solver name (``"closed-form"``, ``"piqp"``, …).
         residuals: one `ResidualModel` (or ``None``) per HOCBF.
         policy: the infeasibility policy when ``solver`` is a name (``"slack"`` or ``"raise"``).
+        fast: run the step as generated code (`hocbf.fastpath.FastFilter`, traced on first use),
+            equal to the autodiff filter to rounding; it falls back to autodiff where it cannot.
     """
 
     def __init__(self, system: System, cbfs: HOCBF | Sequence[HOCBF], controller: Controller,
                  solver: str | QPBackend = "closed-form",
                  residuals: ResidualModel | Sequence[ResidualModel | None] | None = None,
-                 policy: str = "slack") -> None:
+                 policy: str = "slack", fast: bool = False) -> None:
         self.system = system
         self.cbfs = [cbfs] if isinstance(cbfs, HOCBF) else list(cbfs)
         if not self.cbfs:
@@ -60,6 +62,8 @@ class SafetyFilter:
             solver = make_solver(solver, policy=policy)
         self.solver: QPBackend = solver
         self.residuals = self._check_residuals(residuals)
+        self.fast = bool(fast)
+        self._fast_filter = None
 
     def _check_residuals(self, residuals) -> list[ResidualModel | None]:
         if residuals is None:
@@ -77,10 +81,23 @@ class SafetyFilter:
 
     def with_residuals(self, residuals: Sequence[ResidualModel | None] | None) -> SafetyFilter:
         """The same filter with other residuals."""
-        return SafetyFilter(self.system, self.cbfs, self.controller, self.solver, residuals)
+        return SafetyFilter(self.system, self.cbfs, self.controller, self.solver, residuals, fast=self.fast)
+
+    def compiled(self):
+        """The `hocbf.fastpath.FastFilter` of this filter (traced on first call, kept after)."""
+        if self._fast_filter is None:
+            from .fastpath import FastFilter
+
+            self._fast_filter = FastFilter(self)
+        return self._fast_filter
 
     def constraints(self, x: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Stacked rows ``A: (B, q, m)``, ``b: (B, q)`` and barrier values ``h: (B, q)``."""
+        if self.fast:
+            return self.compiled().constraints(x, t)
+        return self._constraints_autodiff(x, t)
+
+    def _constraints_autodiff(self, x: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         rows_a, rows_b, values = [], [], []
         for cbf, res in zip(self.cbfs, self.residuals):
             jet = cbf.jet(x, t)
@@ -91,11 +108,16 @@ class SafetyFilter:
 
     def filter(self, x: Tensor, t: Tensor) -> FilterResult:
         """Filter a batch ``x: (B, n)``, ``t: (B,)``."""
+        if self.fast:
+            return self.compiled().filter(x, t)
+        return self._filter_autodiff(x, t)
+
+    def _filter_autodiff(self, x: Tensor, t: Tensor) -> FilterResult:
         u_nom = self.controller(x, t)
         B, m = x.shape[0], self.system.control_dim
         if tuple(u_nom.shape) != (B, m):
             raise ShapeError(f"controller {self.controller.name} returned {tuple(u_nom.shape)}, expected {(B, m)}")
-        A, b, h = self.constraints(x, t)
+        A, b, h = self._constraints_autodiff(x, t)
         box = self.system.bounds(x)
         lb, ub = (None, None) if box is None else (box[0].expand(B, m), box[1].expand(B, m))
         result = self.solver(QPProblem(u_nom, A, b, lb, ub))
@@ -104,6 +126,10 @@ class SafetyFilter:
     def __call__(self, x: Tensor, t: Tensor) -> Tensor:
         """The filtered input ``(B, m)``."""
         return self.filter(x, t).u
+
+    def fused_step(self, system: System, dt: float):
+        """With ``fast``, the filter and one RK4 step of ``system`` fused (for `simulate`); else ``None``."""
+        return self.compiled().fused_step(system, dt) if self.fast else None
 
     def check_start(self, x0: Tensor, t0: Tensor) -> None:
         """Warn when a start lies outside ``∩ C_j`` (some ``ψ_j < 0``), naming it."""
@@ -119,4 +145,5 @@ class SafetyFilter:
                     stacklevel=2)
 
     def __repr__(self) -> str:
-        return f"SafetyFilter({self.cbfs}, controller={self.controller.name}, solver={self.solver})"
+        fast = ", fast=True" if self.fast else ""
+        return f"SafetyFilter({self.cbfs}, controller={self.controller.name}, solver={self.solver}{fast})"

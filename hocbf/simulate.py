@@ -59,7 +59,9 @@ def simulate(system: System, policy: Policy, x0: Tensor, dt: float, steps: int, 
              stop_on_goal: bool = False, tol: float = 0.0, check_start: bool = True) -> Trajectory:
     """Roll ``policy`` out on ``system`` (the real one) from ``x0: (B, n)`` for ``steps`` steps.
 
-    ``policy`` is any ``(x, t) → u``; a `SafetyFilter`'s QP statuses are counted per state.
+    ``policy`` is any ``(x, t) → u``; a `SafetyFilter`'s QP statuses are counted per state. A fast
+    filter (``SafetyFilter(..., fast=True)`` or `hocbf.fastpath.compile_filter`) runs the filter,
+    the RK4 step and the bookkeeping as generated code, with the same results.
     ``barriers`` default to the filter's. With ``stop_on_goal`` a state freezes once
     ``goal(x)`` holds, and the loop ends when every state has.
     """
@@ -69,6 +71,11 @@ def simulate(system: System, policy: Policy, x0: Tensor, dt: float, steps: int, 
     if barriers is None and filt is not None:
         barriers = [cbf.barrier for cbf in filt.cbfs]
     barriers = list(barriers or [])
+    fused = _fused_step(filt, system, dt, x0, barriers)
+    if fused is not None:
+        from .fastpath.rollout import simulate_fused
+
+        return simulate_fused(fused, system, x0, dt, steps, t0, barriers, goal, stop_on_goal, tol, check_start)
     m = system.control_dim
     xs = torch.empty(B, steps + 1, n, dtype=dtype)
     us = torch.zeros(B, steps, m, dtype=dtype)
@@ -118,3 +125,13 @@ def simulate(system: System, policy: Policy, x0: Tensor, dt: float, steps: int, 
         t=t0 + dt * torch.arange(T + 1, dtype=dtype), x=xs[:, : T + 1], u=us[:, :T],
         h=hs[:, : T + 1] if hs is not None else None, safe=min_h >= -tol if barriers else torch.ones(B, dtype=torch.bool),
         min_h=min_h, reached_goal=reached, steps=n_steps, infeasible=infeasible, tol=tol)
+
+
+def _fused_step(filt, system: System, dt: float, x0: Tensor, barriers: list[Barrier]):
+    """A fast filter's fused filter + RK4 step when it applies (its own barriers, float64), else ``None``."""
+    make = getattr(filt, "fused_step", None)
+    if make is None or x0.dtype != torch.float64 or x0.device.type != "cpu":
+        return None
+    if [id(b) for b in barriers] != [id(cbf.barrier) for cbf in filt.cbfs]:
+        return None
+    return make(system, dt)

@@ -19,9 +19,10 @@ if TYPE_CHECKING:
 
     from .targets import Targets
 
-#: the columns every row has: state, time, paired control, measured h^(1..r), h, barrier, trajectory
-COLUMNS = ("x", "t", "u", "targets", "h", "barrier", "trajectory")
+#: the columns every row has: state, time, paired controls, measured h^(1..r), h, barrier, trajectory
+COLUMNS = ("x", "t", "u", "u_lower", "targets", "h", "barrier", "trajectory")
 _INT_COLUMNS = ("barrier", "trajectory")
+_ORDER_COLUMNS = ("targets", "u_lower")  # one entry per order: NaN-padded past a barrier's own r
 _FORMAT = "hocbf.replay"
 
 
@@ -29,7 +30,8 @@ class ReplayBuffer:
     """A ring buffer of measured rows; once ``capacity`` is reached the oldest rows are overwritten.
 
     Columns: ``x: (N, n)``, ``t: (N,)``, ``u: (N, m)`` (the control paired with ``h^(r)``),
-    ``targets: (N, r)`` = ``h^(1) … h^(r)`` (NaN-padded past a barrier's own ``r``),
+    ``u_lower: (N, r−1, m)`` (the controls the lower estimates picked up, see `Targets`),
+    ``targets: (N, r)`` = ``h^(1) … h^(r)`` (both NaN-padded past a barrier's own ``r``),
     ``h: (N,)``, ``barrier: (N,)`` (index of the barrier in the filter), ``trajectory: (N,)`` (id).
 
     Args:
@@ -65,31 +67,38 @@ class ReplayBuffer:
         self._next_trajectory += count
         return ids
 
-    def add(self, x, t, u, targets, h, barrier, trajectory) -> None:
-        """Append rows: ``x: (N, n)``, ``t, h: (N,)``, ``u: (N, m)``, ``targets: (N, r)``, ``barrier, trajectory: (N,)`` or scalars."""
+    def add(self, x, t, u, targets, h, barrier, trajectory, u_lower=None) -> None:
+        """Append rows: ``x: (N, n)``, ``t, h: (N,)``, ``u: (N, m)``, ``targets: (N, r)``,
+        ``u_lower: (N, r−1, m)`` (default zeros), ``barrier, trajectory: (N,)`` or scalars."""
         rows = {"x": _as_2d(x), "t": _as_1d(t), "u": _as_2d(u), "targets": _as_2d(targets), "h": _as_1d(h)}
-        N = rows["x"].shape[0]
+        N, m = rows["u"].shape
+        r = rows["targets"].shape[1]
+        lower = np.zeros((N, r - 1, m)) if u_lower is None else _as_array(u_lower)
+        if lower.shape != (N, r - 1, m):
+            raise ShapeError(f"ReplayBuffer.add: u_lower has shape {lower.shape}, expected {(N, r - 1, m)}")
+        rows["u_lower"] = lower
         rows["barrier"] = np.broadcast_to(np.asarray(barrier, dtype=np.int64), (N,))
         rows["trajectory"] = np.broadcast_to(np.asarray(trajectory, dtype=np.int64), (N,))
         for name, col in rows.items():
-            if col.shape[0] != N:
-                raise ShapeError(f"ReplayBuffer.add: column {name} has {col.shape[0]} rows, x has {N}")
+            if col.shape[0] != rows["x"].shape[0]:
+                raise ShapeError(f"ReplayBuffer.add: column {name} has {col.shape[0]} rows, x has {rows['x'].shape[0]}")
         if N == 0:
             return
         self._allocate(rows)
         data = self._data
         assert data is not None
-        r = rows["targets"].shape[1]
         for name in ("x", "u"):
             if rows[name].shape[1] != data[name].shape[1]:
                 raise ShapeError(f"ReplayBuffer.add: {name} has {rows[name].shape[1]} columns, the buffer "
                                  f"{data[name].shape[1]}")
-        if r > data["targets"].shape[1]:
-            pad = np.full((self.capacity, r - data["targets"].shape[1]), np.nan)
-            data["targets"] = np.concatenate([data["targets"], pad], axis=1)
-        targets = np.full((N, data["targets"].shape[1]), np.nan)
-        targets[:, :r] = rows["targets"]
-        rows["targets"] = targets
+        for name in _ORDER_COLUMNS:  # NaN-pad the per-order columns to the widest relative degree
+            width, have = rows[name].shape[1], data[name].shape[1]
+            if width > have:
+                pad = np.full((self.capacity, width - have, *data[name].shape[2:]), np.nan)
+                data[name] = np.concatenate([data[name], pad], axis=1)
+            elif width < have:
+                pad = np.full((N, have - width, *rows[name].shape[2:]), np.nan)
+                rows[name] = np.concatenate([rows[name], pad], axis=1)
         self._next_trajectory = max(self._next_trajectory, int(rows["trajectory"].max()) + 1)
         if N > self.capacity:  # only the newest rows fit
             rows = {k: v[N - self.capacity :] for k, v in rows.items()}
@@ -112,7 +121,7 @@ class ReplayBuffer:
             raise ShapeError(f"trajectory_ids must have shape ({traj.batch},), got {ids.shape}")
         x = traj.x.detach().cpu().numpy()[targets.state, targets.step]
         t = traj.t.detach().cpu().numpy()[targets.step]
-        self.add(x, t, targets.u, targets.derivs, targets.h, barrier, ids[targets.state])
+        self.add(x, t, targets.u, targets.derivs, targets.h, barrier, ids[targets.state], targets.u_lower)
 
     def _allocate(self, rows: Mapping[str, np.ndarray]) -> None:
         if self._data is not None:
@@ -143,7 +152,7 @@ class ReplayBuffer:
         out = {name: torch.from_numpy(np.ascontiguousarray(col[keep])) for name, col in data.items()}
         if barrier is not None and keep.any():
             r = int((~torch.isnan(out["targets"])).all(0).sum())
-            out["targets"] = out["targets"][:, :r]
+            out["targets"], out["u_lower"] = out["targets"][:, :r], out["u_lower"][:, : r - 1]
         return out
 
     def sample(self, n: int) -> dict[str, Tensor]:
@@ -234,12 +243,15 @@ class ReplayBuffer:
         return buf
 
 
-def _as_2d(value) -> np.ndarray:
+def _as_array(value) -> np.ndarray:
     arr = value.detach().cpu().numpy() if isinstance(value, Tensor) else np.asarray(value)
-    arr = arr.astype(np.float64, copy=False)
+    return arr.astype(np.float64, copy=False)
+
+
+def _as_2d(value) -> np.ndarray:
+    arr = _as_array(value)
     return arr[:, None] if arr.ndim == 1 else arr
 
 
 def _as_1d(value) -> np.ndarray:
-    arr = value.detach().cpu().numpy() if isinstance(value, Tensor) else np.asarray(value)
-    return arr.astype(np.float64, copy=False).reshape(-1)
+    return _as_array(value).reshape(-1)

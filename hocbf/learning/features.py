@@ -91,7 +91,8 @@ def angle_states(system: System, samples: tuple[Tensor, Tensor] | None = None) -
     for i in range(system.state_dim):
         shift = torch.zeros_like(x)
         shift[:, i] = 2 * math.pi
-        periodic = torch.allclose(system.f(x + shift, t), f0, atol=1e-9) and torch.allclose(system.g(x + shift, t), g0, atol=1e-9)
+        periodic = (torch.allclose(system.f(x + shift, t), f0, atol=1e-9)
+                    and torch.allclose(system.g(x + shift, t), g0, atol=1e-9))
         shift[:, i] = 0.37
         depends = not (torch.allclose(system.f(x + shift, t), f0, atol=1e-12)
                        and torch.allclose(system.g(x + shift, t), g0, atol=1e-12))

@@ -116,7 +116,7 @@ class MLPResidual(ResidualModel):
         self.sigma_scale.copy_(scale[-1] / torch.where(u_rms > 1e-8, u_rms, torch.ones_like(u_rms)))
 
     def forward(self, x: Tensor, t: Tensor) -> Remainder:
-        """``Remainder`` at ``x: (B, n)``, ``t: (B,)``: ``delta (B, r)``, ``sigma (B, m)``, ``margin (B,)`` or ``None``."""
+        """The remainder at ``x: (B, n)``, ``t: (B,)``: ``delta (B, r)``, ``sigma (B, m)``, ``margin (B,)``/``None``."""
         z = (self.featurize(x, t).to(self.in_mean.dtype) - self.in_mean) / self.in_std
         o = self.net(z.to(DTYPES[self.dtype_name])).to(x.dtype)
         d = self.out_mean.to(x.dtype) + self.out_scale.to(x.dtype) * o[:, : self.n_delta]

@@ -9,6 +9,8 @@ Times may be non-uniform (a robot's log); a uniform grid computes the weights on
 Under zero-order hold ``h^(r)`` jumps with ``u``, so the ``h^(r)`` estimate at ``t_k`` is an
 average of ``drift + gain·u`` over the stencil: it is paired with the same average of the
 controls (its Peano kernel), e.g. ``(u_{k−1} + u_k)/2`` for the second central difference.
+The lower orders pick up the jumps too (the central ``h'`` is off by ``G·dt/4·(u_k − u_{k−1})``):
+each is paired with its own control weighting, which the learner multiplies by its ``gain + Σ``.
 """
 from __future__ import annotations
 
@@ -77,14 +79,17 @@ class Targets:
     """Measured derivatives on the interior samples of a batch of trajectories.
 
     ``state, step: (N,)`` index the sample (trajectory ``state`` of the batch, time index
-    ``step``); ``derivs: (N, r)`` = ``h^(1) … h^(r)``; ``u: (N, m)`` the control paired with
-    ``h^(r)``; ``h: (N,)`` the sampled value itself.
+    ``step``); ``derivs: (N, r)`` = the estimates of ``h^(1) … h^(r)``; ``u: (N, m)`` the control
+    paired with ``h^(r)``; ``u_lower: (N, r−1, m)`` the control weighting each lower estimate picked
+    up from the jumps of ``u`` (it measures ``h^(m) + G·u_lower_m``, ``G`` the real ``L_g h^(r−1)``);
+    ``h: (N,)`` the sampled value itself.
     """
 
     state: np.ndarray
     step: np.ndarray
     derivs: np.ndarray
     u: np.ndarray
+    u_lower: np.ndarray
     h: np.ndarray
 
     def __len__(self) -> int:
@@ -102,16 +107,22 @@ def stencil_weights(offsets: np.ndarray, r: int, degree: int) -> np.ndarray:
 
 
 def control_weights(weights: np.ndarray, offsets: np.ndarray, edges: np.ndarray, r: int) -> np.ndarray:
-    """How much each held control contributes to the ``h^(r)`` estimate: ``(..., E-1)``.
+    """How much each held control enters each order's estimate: ``(..., r, E-1)``.
 
-    ``weights: (..., P)`` is the ``h^(r)`` row of `stencil_weights` at ``offsets: (..., P)``;
-    ``edges: (..., E)`` are the sample times bounding the zero-order-hold intervals. The estimate
-    is ``∫ h^(r)(τ) K(τ) dτ`` with the Peano kernel ``K(τ) = Σ_j w_j (τ_j − τ)_+^(r−1)/(r−1)!``,
-    so interval ``[e_i, e_{i+1}]`` weighs ``Σ_j w_j ((τ_j − e_i)_+^r − (τ_j − e_{i+1})_+^r)/r!``.
+    ``weights: (..., r, P)`` come from `stencil_weights` at ``offsets: (..., P)`` (from ``t_k``);
+    ``edges: (..., E)`` are the sample times bounding the zero-order-hold intervals. By Taylor's
+    formula with integral remainder about ``t_k``, the order-``m`` estimate is
+    ``h^(m)(t_k) + Σ_j w_mj ∫_0^{τ_j} h^(r)(s) (τ_j − s)^(r−1)/(r−1)! ds``; with ``h^(r) = A + G u``
+    (``A, G`` frozen over the stencil) that is ``h^(m) + G·Σ_i ω_mi u_i`` for ``m < r`` (weights
+    summing to 0: ``dt/4·(u_k − u_{k−1})`` for the central ``h'``) and ``A + G·Σ_i ω_ri u_i``
+    for ``m = r`` (summing to 1: ``(u_{k−1} + u_k)/2`` for the central ``h''``).
     """
-    ramp = np.clip(offsets[..., None, :] - edges[..., :, None], 0.0, None) ** r / math.factorial(r)  # (..., E, P)
-    cumulative = (ramp * weights[..., None, :]).sum(-1)  # (..., E)
-    return cumulative[..., :-1] - cumulative[..., 1:]
+    tau = offsets[..., None, None, :]  # (..., 1, 1, P)
+    lo, hi = np.minimum(tau, 0.0), np.maximum(tau, 0.0)
+    a = np.clip(edges[..., None, :-1, None], lo, hi)  # (..., 1, E-1, P)
+    b = np.clip(edges[..., None, 1:, None], lo, hi)
+    part = np.sign(tau) * ((tau - a) ** r - (tau - b) ** r) / math.factorial(r)
+    return (part * weights[..., :, None, :]).sum(-1)
 
 
 def differentiate(h: np.ndarray, times: np.ndarray, u: np.ndarray, lengths: np.ndarray, r: int,
@@ -119,8 +130,9 @@ def differentiate(h: np.ndarray, times: np.ndarray, u: np.ndarray, lengths: np.n
     """Targets on every interior sample of each trajectory's active part.
 
     ``h: (B, T+1)`` sampled barrier values; ``times: (T+1,)`` shared or ``(B, T+1)`` per
-    trajectory; ``u: (B, T, m)`` held controls (``u[:, k]`` on ``[t_k, t_{k+1}]``);
-    ``lengths: (B,)`` active steps per trajectory (samples ``0 … lengths[b]`` are used).
+    trajectory (increasing; non-uniform steps get per-row weights); ``u: (B, T, m)`` held
+    controls (``u[:, k]`` on ``[t_k, t_{k+1}]``); ``lengths: (B,)`` active steps per trajectory
+    (samples ``0 … lengths[b]`` are used).
     """
     diff = diff or Differentiator()
     h, u = np.asarray(h, dtype=np.float64), np.asarray(u, dtype=np.float64)
@@ -136,21 +148,22 @@ def differentiate(h: np.ndarray, times: np.ndarray, u: np.ndarray, lengths: np.n
     state, col = np.nonzero(valid)
     step = steps[col]
     if len(step) == 0:
-        return Targets(state=state, step=step, derivs=np.zeros((0, r)), u=np.zeros((0, u.shape[-1])), h=np.zeros(0))
+        m = u.shape[-1]
+        return Targets(state=state, step=step, derivs=np.zeros((0, r)), u=np.zeros((0, m)),
+                       u_lower=np.zeros((0, r - 1, m)), h=np.zeros(0))
     window = np.arange(-reach, reach + 1)  # every sample the stencil spans (edges of the held intervals)
     points = window[::s]  # the stencil's own samples
-    if times.ndim == 1:
-        t_window = times[steps[:1, None] + window] - times[steps[:1, None]]  # uniform grid: one set of weights
-        uniform = np.allclose(times[steps[:, None] + window] - times[steps][:, None], t_window, rtol=1e-9,
-                              atol=1e-12 * max(1.0, float(np.abs(times).max())))
-        t_window = t_window if uniform else times[step[:, None] + window] - times[step][:, None]
-    else:
-        t_window = times[state[:, None], step[:, None] + window] - times[state, step][:, None]
+    grid = np.broadcast_to(times, (B, T1)) if times.ndim == 1 else times
+    t_window = grid[state[:, None], step[:, None] + window] - grid[state, step][:, None]  # (N, 2·reach+1)
+    tol = 1e-9 * max(1.0, float(np.abs(t_window).max()))
+    if np.allclose(t_window, t_window[:1], rtol=0.0, atol=tol):
+        t_window = t_window[:1]  # a uniform grid: one set of weights for every row
     t_points = t_window[..., ::s]
     W = stencil_weights(t_points, r, degree)  # (1 or N, r, P)
     samples = h[state[:, None], step[:, None] + points]  # (N, P)
     derivs = np.einsum("nrp,np->nr", np.broadcast_to(W, (len(step), *W.shape[1:])), samples)
-    omega = control_weights(W[:, r - 1], t_points, t_window, r)  # (1 or N, 2·reach)
+    omega = control_weights(W, t_points, t_window, r)  # (1 or N, r, 2·reach)
     held = u[state[:, None], step[:, None] + window[:-1]]  # (N, 2·reach, m)
-    u_paired = np.einsum("ni,nim->nm", np.broadcast_to(omega, held.shape[:2]), held)
-    return Targets(state=state, step=step, derivs=derivs, u=u_paired, h=h[state, step])
+    paired = np.einsum("nri,nim->nrm", np.broadcast_to(omega, (len(step), *omega.shape[1:])), held)
+    return Targets(state=state, step=step, derivs=derivs, u=paired[:, r - 1], u_lower=paired[:, : r - 1],
+                   h=h[state, step])

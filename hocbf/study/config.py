@@ -10,7 +10,7 @@ The layout (see ``docs/studies.md``)::
     [goal]         center, half_width, position
     [sampler]      kind = "box" | "fixed" | "list", ...
     [integration]  dt, steps, t0, stop_on_goal
-    [solver]       name, policy, params
+    [solver]       name, policy, params, fast
     [train]        any field of hocbf.learning.TrainConfig (but orders, margin: set per method)
     [evaluation]   starts, seed, tolerance, methods
     [sweep]        cells = [...] | grid = {param = [...]}, scenarios = [...]
@@ -37,7 +37,7 @@ from .tables import Table, length, non_negative, positive
 #: installed TrainConfig lacks are dropped)
 DEFAULT_QUICK: dict[str, Any] = {
     "max_cells": 2,
-    "train": {"trajectories": 2, "rounds": 1, "steps": 25, "epochs": 2},
+    "train": {"trajectories": 2, "rounds": 1, "steps": 25, "epochs": 2, "min_steps": 10},
     "evaluation": {"starts": 4},
     "integration": {"steps": 40},
 }
@@ -74,6 +74,7 @@ class BarrierSpec:
     c: float | tuple[float, ...] | None = None
     relative_degree: int | None = None
     label: str = ""
+    where: str = "barriers"
 
 
 @dataclass(frozen=True)
@@ -114,11 +115,13 @@ class IntegrationSpec:
 
 @dataclass(frozen=True)
 class SolverSpec:
-    """The QP backend by name, its infeasibility ``policy`` and other keyword ``params``."""
+    """The QP backend by name, its infeasibility ``policy`` and other keyword ``params``; ``fast``: the
+    filter step as generated code (`SafetyFilter(fast=True)`, equal to the autodiff one to rounding)."""
 
     name: str = "closed-form"
     policy: str = "slack"
     params: dict[str, Any] = field(default_factory=dict)
+    fast: bool = False
 
 
 @dataclass(frozen=True)
@@ -256,8 +259,8 @@ def train_fields() -> dict[str, Any] | None:
 
 
 def _parse(raw: dict[str, Any], source: str, quick: bool) -> StudyConfig:
-    max_cells = raw.pop("__max_cells__", None)
     top = Table(raw, "", source)
+    max_cells = top.take("__max_cells__", "int", None)  # set by apply_quick
     study = top.table("study", required=True)
     name = study.take("name", "str")
     description = study.take("description", "str", "")
@@ -305,17 +308,14 @@ def _system(t: Table) -> SystemSpec:
     for key, value in params.items():
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise t.error(f"params.{key}", f"must be a number, got {value!r}")
-    bounds: Any = "default"
-    if t.has("control_bounds"):
-        lo_hi = t.take("control_bounds", "matrix", check=length(2))
-        if len(lo_hi[0]) != len(lo_hi[1]):
-            raise t.error("control_bounds", "needs [u_min, u_max] lists of the same length")
-        bounds = (lo_hi[0], lo_hi[1])
-    if t.has("unbounded"):
-        if t.take("unbounded", "bool"):
-            bounds = None
-    else:
-        t.known.append("unbounded")
+    bounds: Any = t.take("control_bounds", ("matrix", "str"), "default",
+                         lambda v: None if not isinstance(v, str) or v == "none" else
+                         'must be [u_min, u_max] or "none"')
+    if isinstance(bounds, tuple):
+        if len(bounds) != 2 or len(bounds[0]) != len(bounds[1]):
+            raise t.error("control_bounds", f"needs [u_min, u_max], two lists of the same length, got {bounds!r}")
+    elif bounds == "none":
+        bounds = None
     t.finish()
     return SystemSpec(name, params, bounds)
 
@@ -333,7 +333,7 @@ def _barrier(t: Table) -> BarrierSpec:
     relative_degree = t.take("relative_degree", "int", None, positive)
     label = t.take("label", "str", name)
     t.finish()
-    return BarrierSpec(name, params, K, alphas, c, relative_degree, label)
+    return BarrierSpec(name, params, K, alphas, c, relative_degree, label, t.where)
 
 
 def _goal(t: Table) -> GoalSpec:
@@ -385,7 +385,7 @@ def _solver(t: Table | None) -> SolverSpec:
     spec = SolverSpec(t.take("name", "str", "closed-form"),
                       t.take("policy", "str", "slack",
                              lambda v: None if v in ("slack", "raise") else 'must be "slack" or "raise"'),
-                      t.take("params", "table", {}))
+                      t.take("params", "table", {}), t.take("fast", "bool", False))
     t.finish()
     return spec
 

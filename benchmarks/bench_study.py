@@ -1,0 +1,68 @@
+"""Target 5: ``studies/experiment3.toml`` end to end (training included): <= 60 s on 2 cores, <= 2 GB.
+
+Runs the study in a subprocess as it is (the baseline), with ``[solver] fast = true`` (the evaluation
+rollouts on the fast path), and with the trainer's exploration filter on the fast path too
+(``SafetyFilter(..., fast=True)`` patched into `hocbf.learning.trainer`: what passing the study's
+``fast`` on to the trainer gives). Skipped where the study runner (``hocbf run``) is missing;
+``-k "not study"`` leaves these out (minutes).
+"""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+STUDY = ROOT / "studies" / "experiment3.toml"
+RUN = """
+import functools, json, resource, sys, time
+if sys.argv[3] == "1":
+    import hocbf.learning.trainer as trainer
+    from hocbf.safety_filter import SafetyFilter
+    trainer.SafetyFilter = functools.partial(SafetyFilter, fast=True)
+from hocbf.cli import main
+start = time.perf_counter()
+rc = main(["run", sys.argv[1], "--out", sys.argv[2], "--no-progress"])
+print(json.dumps({"rc": rc, "wall": time.perf_counter() - start,
+                  "peak_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
+"""
+
+
+def _study(fast: bool, trainer: bool) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        text = STUDY.read_text()
+        if fast:
+            text = text.replace('[solver]\nname = "closed-form"', '[solver]\nname = "closed-form"\nfast = true')
+        study = Path(tmp) / "experiment3.toml"
+        study.write_text(text)
+        proc = subprocess.run([sys.executable, "-c", RUN, str(study), str(Path(tmp) / "out"), str(int(trainer))],
+                              capture_output=True, text=True, cwd=ROOT)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.parametrize("fast,trainer", [(False, False), (True, False), (True, True)],
+                         ids=["autodiff", "fast-eval", "fast-eval+train"])
+def test_study_experiment3(benchmark, fast, trainer):
+    if not STUDY.exists():
+        pytest.skip("studies/experiment3.toml is missing")
+    try:
+        import hocbf.cli  # noqa: F401
+    except ImportError:
+        pytest.skip("the study runner (hocbf.cli) is not there yet")
+    facts = {}
+
+    def run():
+        facts.update(_study(fast, trainer))
+
+    benchmark.group = "5-study-exp3"
+    start = time.perf_counter()
+    benchmark.pedantic(run, rounds=1, iterations=1)
+    benchmark.extra_info = {"states": 1, "baseline": not fast, "peak_mib": facts.get("peak_mib"),
+                            "target": {"max_seconds": 60.0} if fast else None,
+                            "wall_s": time.perf_counter() - start}

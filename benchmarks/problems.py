@@ -1,0 +1,173 @@
+"""The benchmarked problems (the paper's experiments) and the peers written as their users would.
+
+* `unicycle_filter`: experiment 1, unicycle + circle, ECBF ``ḧ + 6ḣ + h >= 0``, ``|ω| <= 1``.
+* `experiment2_filter`: three barriers (two circles, an ellipse) + the box.
+* `experiment3`: the moving obstacle; real ``u = 0.7``.
+* `numpy_qpsolvers_*`: hand-derived Lie derivatives in numpy, one ``qpsolvers.solve_qp`` per state.
+* `cbfpy_filter`: the same problem in cbfpy (JAX, jit), when it is installed.
+"""
+from __future__ import annotations
+
+import math
+import os
+
+import numpy as np
+import qpsolvers
+import torch
+
+import hocbf
+from hocbf import HOCBF, BoxGoal, SafetyFilter
+
+GOAL_XY = (2.5, 2.5)
+GOAL = BoxGoal(GOAL_XY, 0.25)
+K = [1.0, 6.0]
+
+
+def unicycle_filter(solver: str = "closed-form", fast: bool = False, system=None) -> SafetyFilter:
+    """Experiment 1's filter on the nominal unicycle."""
+    system = system or hocbf.make_system("unicycle")
+    circle = hocbf.make_barrier("circle", center=(0.0, 0.0), radius=1.5)
+    ctrl = hocbf.make_controller("go-to-goal", system=system, goal=GOAL_XY)
+    return SafetyFilter(system, [HOCBF.exponential(circle, system, K=K)], ctrl, solver=solver, fast=fast)
+
+
+EXP2_BARRIERS = (("circle", {"center": (-2.0, 1.0), "radius": 0.5}),
+                 ("circle", {"center": (1.0, 1.0), "radius": 1.0}),
+                 ("ellipse", {"center": (-1.0, -1.0), "axes": (1.0, 0.5)}))
+
+
+def experiment2_filter(solver: str = "daqp", fast: bool = False) -> SafetyFilter:
+    """Experiment 2: three barriers and the input box (one control)."""
+    system = hocbf.make_system("unicycle")
+    cbfs = [HOCBF.exponential(hocbf.make_barrier(name, **kw), system, K=K) for name, kw in EXP2_BARRIERS]
+    ctrl = hocbf.make_controller("go-to-goal", system=system, goal=GOAL_XY)
+    return SafetyFilter(system, cbfs, ctrl, solver=solver, fast=fast)
+
+
+def experiment3(fast: bool = False, learned: bool = False) -> tuple[SafetyFilter, hocbf.System]:
+    """Experiment 3's filter (optionally with an untrained 2×200 MLP residual) and the real system."""
+    system = hocbf.make_system("unicycle")
+    bar = hocbf.make_barrier("moving-circle", center=(-2.0, 0.0), velocity=(0.06, 0.0), radius=0.5)
+    cbf = HOCBF.exponential(bar, system, K=K)
+    ctrl = hocbf.make_controller("go-to-goal", system=system, goal=GOAL_XY)
+    filt = SafetyFilter(system, [cbf], ctrl, fast=fast)
+    if learned:
+        from hocbf.learning.mlp import MLPResidual
+
+        torch.manual_seed(0)
+        filt = filt.with_residuals([MLPResidual.for_hocbf(cbf)])
+    return filt, system.with_params(u=0.7)
+
+
+def starts(n: int, seed: int = 0) -> torch.Tensor:
+    """The paper's starts: uniform in ``[-2.5, -1.5]²``, heading to the goal plus N(0, 0.1²): ``(n, 3)``."""
+    g = torch.Generator().manual_seed(seed)
+    p = -2.5 + torch.rand(n, 2, generator=g, dtype=torch.float64)
+    heading = torch.atan2(GOAL_XY[1] - p[:, 1], GOAL_XY[0] - p[:, 0]) + 0.1 * torch.randn(n, generator=g, dtype=torch.float64)
+    return torch.cat([p, heading[:, None]], dim=1)
+
+
+def states(B: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """``B`` states in the workspace and times: ``(B, 3)``, ``(B,)``."""
+    g = torch.Generator().manual_seed(seed)
+    x = torch.empty(B, 3, dtype=torch.float64)
+    x[:, :2] = -3 + 6 * torch.rand(B, 2, generator=g, dtype=torch.float64)
+    x[:, 2] = math.pi * (2 * torch.rand(B, generator=g, dtype=torch.float64) - 1)
+    return x, torch.zeros(B, dtype=torch.float64)
+
+
+# the numpy + qpsolvers user -------------------------------------------------------------------
+
+R, L, U = 0.1, 0.1, 1.0
+
+
+def _heading(x: np.ndarray) -> float:
+    bearing = math.atan2(GOAL_XY[1] - x[1], GOAL_XY[0] - x[0])
+    return L / R * 0.5 * ((bearing - x[2] + math.pi) % (2 * math.pi) - math.pi)
+
+
+def _ecbf_row(x: np.ndarray, center: tuple[float, float], Q: np.ndarray, level: float) -> tuple[np.ndarray, float]:
+    """``a·u >= b`` of ``h = dᵀQd − level`` by hand: ``ḣ = 2dᵀQv``, ``ḧ = 2vᵀQv + 2dᵀQ v̇``."""
+    s, c = math.sin(x[2]), math.cos(x[2])
+    d = x[:2] - center
+    v = R * U * np.array([c, s])
+    dv = R * U * np.array([-s, c]) * (R / L)  # ∂v/∂θ · θ̇ per unit ω
+    h = d @ Q @ d - level
+    hd = 2 * d @ Q @ v
+    a = np.array([2 * d @ Q @ dv])
+    return a, -(2 * v @ Q @ v + K[1] * hd + K[0] * h)
+
+
+def numpy_qpsolvers_step(x: np.ndarray, barriers=(((0.0, 0.0), np.eye(2), 2.25),), solver: str = "daqp") -> np.ndarray:
+    """One state the way a numpy user writes it: hand-derived rows, then ``qpsolvers.solve_qp``."""
+    k = _heading(x)
+    rows = [_ecbf_row(x, c, Q, lvl) for c, Q, lvl in barriers]
+    G = -np.array([a for a, _ in rows])
+    h = -np.array([b for _, b in rows])
+    lb, ub = np.array([-1.0]), np.array([1.0])
+    u = qpsolvers.solve_qp(np.eye(1), np.array([-k]), G, h, lb=lb, ub=ub, solver=solver)
+    if u is None:  # infeasible: the slack-relaxed QP, penalty 1e6, as hocbf's "slack" policy
+        q = len(rows)
+        P = np.diag(np.r_[1.0, np.full(q, 1e6)])
+        Gs = np.hstack([G, -np.eye(q)])
+        x = qpsolvers.solve_qp(P, np.r_[-k, np.zeros(q)], Gs, h, lb=np.r_[lb, np.full(q, -np.inf)],
+                               ub=np.r_[ub, np.full(q, np.inf)], solver=solver)
+        u = x[:1]
+    return u
+
+
+EXP2_NUMPY = (((-2.0, 1.0), np.eye(2), 0.25), ((1.0, 1.0), np.eye(2), 1.0), ((-1.0, -1.0), np.diag([1.0, 4.0]), 1.0))
+
+
+# cbfpy ----------------------------------------------------------------------------------------
+
+def cbfpy_reason() -> str | None:
+    """Why cbfpy cannot be benchmarked here (``None``: it can)."""
+    try:
+        import cbfpy  # noqa: F401
+        import jax
+    except ImportError as exc:
+        return f"cbfpy is not installed ({exc}); pip install '.[bench]' adds it"
+    if not jax.config.jax_enable_x64:
+        return "JAX was imported without x64 before the benchmarks set JAX_ENABLE_X64=1"
+    return None
+
+
+def cbfpy_filter(solver_tol: float = 1e-3):
+    """cbfpy's safety filter of experiment 1 (its default QP tolerance), jitted: ``(z) → u`` and its vmap."""
+    os.environ.setdefault("JAX_ENABLE_X64", "1")
+    import jax
+    import jax.numpy as jnp
+    from cbfpy import CBF, CBFConfig
+
+    c1, c2 = sorted((-np.roots([1.0, K[1], K[0]]).real).tolist(), reverse=True)
+
+    class UnicycleConfig(CBFConfig):
+        def __init__(self):
+            super().__init__(n=3, m=1, u_min=[-1.0], u_max=[1.0], solver_tol=solver_tol)
+
+        def f(self, z):
+            return jnp.array([R * U * jnp.cos(z[2]), R * U * jnp.sin(z[2]), 0.0])
+
+        def g(self, z):
+            return jnp.array([[0.0], [0.0], [R / L]])
+
+        def h_2(self, z):
+            return jnp.array([z[0] ** 2 + z[1] ** 2 - 1.5**2])
+
+        def alpha(self, h):  # ψ_1 = ḣ + c_1 h (alpha_2), then ψ̇_1 + c_2 ψ_1 >= 0 (alpha)
+            return c2 * h
+
+        def alpha_2(self, h):
+            return c1 * h
+
+    cbf = CBF.from_config(UnicycleConfig())
+
+    def heading(z):
+        bearing = jnp.arctan2(GOAL_XY[1] - z[1], GOAL_XY[0] - z[0])
+        return jnp.array([L / R * 0.5 * (jnp.remainder(bearing - z[2] + jnp.pi, 2 * jnp.pi) - jnp.pi)])
+
+    def step(z):
+        return cbf.safety_filter(z, heading(z))
+
+    return jax.jit(step), jax.jit(jax.vmap(step))

@@ -1,0 +1,125 @@
+"""The ``hocbf`` command: ``run`` a study, list ``plugins``, ``plot`` a run's figures, ``fit`` a robot log."""
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from .errors import ConfigError, HocbfError
+
+
+def _run(args: argparse.Namespace) -> int:
+    from .study import Study, format_table
+
+    study = Study.from_file(args.study, quick=args.quick)
+    out = Path(args.out) if args.out else study.default_out()
+    try:
+        table = study.run(out, resume=args.resume, workers=args.workers, progress=not args.no_progress)
+    except KeyboardInterrupt:
+        print(f"hocbf run: interrupted; the finished cells are in {out}: add --resume to continue",
+              file=sys.stderr)
+        return 130
+    print(f"{study.config.name}: {len(study.cells)} cell(s) x {len(study.config.evaluation.methods)} method(s) "
+          f"-> {out / 'results.csv'}")
+    print(format_table(table))
+    return 0
+
+
+def _plugins(args: argparse.Namespace) -> int:
+    from .registry import GROUPS, plugins
+
+    for group in GROUPS:
+        found = plugins(group)
+        print(f"{group}:")
+        if not found:
+            print("  (none)")
+        width = max((len(n) for n in found), default=0)
+        for name in sorted(found):
+            print(f"  {name:<{width}}  {found[name].origin}")
+    return 0
+
+
+def _plot(args: argparse.Namespace) -> int:
+    from .study.plots import plot_run
+
+    written = plot_run(Path(args.out), formats=tuple(args.format))
+    for path in written:
+        print(path)
+    return 0
+
+
+def _fit(args: argparse.Namespace) -> int:
+    from .learning import fit_log
+    from .study import load_study
+    from .study.methods import ALL_ORDERS, TOP_ORDER
+    from .study.scene import build_scene
+    from .study.training import train_config
+
+    config = load_study(args.study)
+    cells = {c.name: c for c in config.cells}
+    if args.cell is not None and args.cell not in cells:
+        raise ConfigError(f"{args.study}: no sweep cell {args.cell!r}; the cells are {list(cells)}")
+    scene = build_scene(config, cells[args.cell] if args.cell else config.cells[0])
+    training = ALL_ORDERS if args.orders == "all" else TOP_ORDER
+    train_cfg = train_config(scene, training)
+    path = fit_log(args.log, scene.nominal_filter, train_cfg, out=args.out, time=args.time, state=args.state,
+                   control=args.control, run=args.run, epochs=args.epochs)
+    print(f"{len(scene.cbfs)} residual(s) ({', '.join(s.label for s in config.barriers_of(scene.cell))}, "
+          f"orders={training.orders}) -> {path}")
+    return 0
+
+
+def parser() -> argparse.ArgumentParser:
+    """The argument parser of ``hocbf``."""
+    p = argparse.ArgumentParser(prog="hocbf", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run a study file (TOML); prints the results table")
+    run.add_argument("study", help="the study file, e.g. studies/experiment3.toml")
+    run.add_argument("--out", help="output folder (default: runs/<study name>[-quick])")
+    run.add_argument("--resume", action="store_true", help="skip the cells already finished in --out")
+    run.add_argument("--workers", type=int, default=1, help="cells run in this many processes (default 1)")
+    run.add_argument("--quick", action="store_true", help="a small smoke version of the study (seconds)")
+    run.add_argument("--no-progress", action="store_true", help="no progress bars")
+    run.set_defaults(func=_run)
+
+    plug = sub.add_parser("plugins", help="every registered plugin per group, with where it comes from")
+    plug.set_defaults(func=_plugins)
+
+    plot = sub.add_parser("plot", help="figures (PNG + PDF) of a finished run into OUT/figures")
+    plot.add_argument("out", help="the run's output folder (holds results.parquet)")
+    plot.add_argument("--format", nargs="+", default=["png", "pdf"], help="file formats (default: png pdf)")
+    plot.set_defaults(func=_plot)
+
+    fit = sub.add_parser("fit", help="learn residuals from a logged robot run (CSV), with a study file's "
+                                      "system, barriers, chain and [train] settings")
+    fit.add_argument("log", help="the log: a CSV of time, state and control columns")
+    fit.add_argument("--study", required=True, help="the study file that describes the nominal model and barriers")
+    fit.add_argument("--cell", help="the sweep cell whose barriers to use (default: the first)")
+    fit.add_argument("--orders", choices=("all", "top"), default="all", help="orders to learn (default: all)")
+    fit.add_argument("--out", help="the checkpoint to write (default: residuals.pt)")
+    fit.add_argument("--time", default="t", help="the time column (default: t)")
+    fit.add_argument("--state", nargs="+", help="the state columns (default: the system's names, else x0 x1 ...)")
+    fit.add_argument("--control", nargs="+", help="the control columns (default: the system's names, else u0 ...)")
+    fit.add_argument("--run", default="run", help="the column of recording ids, if any (default: run)")
+    fit.add_argument("--epochs", type=int, help="passes over the log (default: the study's epochs x rounds)")
+    fit.set_defaults(func=_fit)
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``hocbf`` console script; a `HocbfError` prints one line and exits 2."""
+    args = parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except HocbfError as exc:
+        print(f"hocbf {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"hocbf {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,140 @@
+"""Checkpoints of trained residuals: weights, standardization, margin and the config to rebuild them.
+
+A checkpoint is a plain dict of tensors, strings and numbers, written atomically with
+``torch.save`` and read with ``torch.load(weights_only=True)`` (no pickled code). It records the
+nominal system (name and parameters) and the barrier (name and repr) each residual was trained
+for; loading it for another system or barrier is refused.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from hocbf.barrier import Barrier
+from hocbf.chain import HOCBF
+from hocbf.errors import CheckpointError
+from hocbf.system import System
+
+from .features import Features, StateFeatures
+from .mlp import MLPResidual
+
+FORMAT = "hocbf.residuals"
+VERSION = 1
+
+
+def save_residuals(path: str | os.PathLike, residuals: Sequence[MLPResidual],
+                   extra: dict[str, Any] | None = None) -> Path:
+    """Write ``residuals`` (one per barrier) to ``path`` atomically; ``extra``: JSON-able notes (e.g. the config)."""
+    path = Path(path)
+    entries = []
+    for model in residuals:
+        if not isinstance(model, MLPResidual):
+            raise CheckpointError(f"save_residuals saves MLPResidual models, got {type(model).__name__}")
+        state = {k: v.detach().cpu().clone() for k, v in model.state_dict().items()}
+        entries.append({"config": json.dumps(model.config()), "state_dict": state})
+    payload = {"format": FORMAT, "version": VERSION, "entries": entries, "extra": json.dumps(extra or {})}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(payload, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def save_residual(path: str | os.PathLike, residual: MLPResidual, extra: dict[str, Any] | None = None) -> Path:
+    """`save_residuals` for one residual."""
+    return save_residuals(path, [residual], extra)
+
+
+def read_checkpoint(path: str | os.PathLike) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """The entries (``config`` dict, ``state_dict``) and the ``extra`` notes of a checkpoint, checked."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"no checkpoint at {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # truncated zip, foreign pickle, unsafe globals: all unreadable for us
+        raise CheckpointError(f"{path} is not a readable hocbf checkpoint (truncated, or not written by "
+                              f"hocbf.learning.save_residuals): {type(exc).__name__}: {str(exc)[:200]}") from exc
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"{path} is not a hocbf residual checkpoint (no format {FORMAT!r} marker)")
+    if payload.get("version") != VERSION:
+        raise CheckpointError(f"{path} has checkpoint version {payload.get('version')!r}; this hocbf reads {VERSION}")
+    try:
+        entries = [{"config": json.loads(e["config"]), "state_dict": e["state_dict"]} for e in payload["entries"]]
+        extra = json.loads(payload.get("extra", "{}"))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path} is a damaged hocbf checkpoint: {exc}") from exc
+    return entries, extra
+
+
+def _check_target(path: Path, i: int, meta: dict[str, Any], system: System | None, barrier: Barrier | None) -> None:
+    if system is not None and meta.get("system") is not None:
+        if meta["system"] != system.name or meta.get("params") != system.params:
+            raise CheckpointError(
+                f"{path} residual {i} was trained for system {meta['system']} with {meta.get('params')}, not "
+                f"{system.name} with {system.params}: the remainder is relative to that nominal model; retrain")
+        if meta.get("state_dim") not in (None, system.state_dim):
+            raise CheckpointError(f"{path} residual {i} expects state_dim {meta['state_dim']}, {system.name} has "
+                                  f"{system.state_dim}")
+    if barrier is not None and meta.get("barrier") is not None:
+        if meta["barrier"] != barrier.name or meta.get("barrier_repr") != repr(barrier):
+            raise CheckpointError(f"{path} residual {i} was trained for barrier {meta.get('barrier_repr')}, not "
+                                  f"{barrier!r}; retrain for this barrier")
+
+
+def load_residuals(path: str | os.PathLike, cbfs: HOCBF | Sequence[HOCBF] | None = None, *,
+                   system: System | None = None, barriers: Sequence[Barrier] | None = None,
+                   features: Sequence[Features | None] | None = None) -> list[MLPResidual]:
+    """The residuals saved at ``path``, checked against ``cbfs`` (or ``system`` and ``barriers``).
+
+    Custom (non-default) ``features`` are code, not data: pass them again, one per residual.
+    """
+    path = Path(path)
+    entries, _ = read_checkpoint(path)
+    if cbfs is not None:
+        cbfs = [cbfs] if isinstance(cbfs, HOCBF) else list(cbfs)
+        system = system or cbfs[0].system
+        barriers = [c.barrier for c in cbfs]
+    if barriers is not None and len(barriers) != len(entries):
+        raise CheckpointError(f"{path} holds {len(entries)} residual(s), but {len(barriers)} barrier(s) were given")
+    out = []
+    for i, entry in enumerate(entries):
+        cfg = entry["config"]
+        meta = cfg.get("meta", {})
+        barrier = barriers[i] if barriers is not None else None
+        _check_target(path, i, meta, system, barrier)
+        if cbfs is not None and cfg["relative_degree"] != cbfs[i].relative_degree:
+            raise CheckpointError(f"{path} residual {i} has relative degree {cfg['relative_degree']}, the HOCBF "
+                                  f"{cbfs[i].relative_degree}")
+        feats = features[i] if features is not None else None
+        if feats is None and cfg.get("features") is not None:
+            feats = StateFeatures.from_spec(cfg["features"], barrier)
+        try:
+            model = MLPResidual(cfg["relative_degree"], cfg["control_dim"], cfg["in_dim"], features=feats,
+                                orders=cfg["orders"], hidden=cfg["hidden"], activation=cfg["activation"],
+                                dtype=cfg["dtype"], meta=meta)
+            model.load_state_dict(entry["state_dict"])
+        except (KeyError, RuntimeError, TypeError, ValueError) as exc:
+            raise CheckpointError(f"{path} residual {i} does not match its own config: {exc}") from exc
+        model.use_margin = bool(cfg.get("use_margin", True))
+        out.append(model)
+    return out
+
+
+def load_residual(path: str | os.PathLike, cbf: HOCBF | None = None, **kwargs: Any) -> MLPResidual:
+    """The single residual saved at ``path`` (see `load_residuals`)."""
+    models = load_residuals(path, cbf, **kwargs)
+    if len(models) != 1:
+        raise CheckpointError(f"{path} holds {len(models)} residuals; use load_residuals")
+    return models[0]

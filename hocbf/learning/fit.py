@@ -1,0 +1,213 @@
+"""`fit_log`: learn the residuals from a real robot's log (``t, x…, u…``), no simulator needed.
+
+The log is a table with one row per sample: time, the state and the control held from that
+sample to the next (zero-order hold). An optional run column separates recordings. The
+targets come from `differentiate`, the fit from the same `fit_residual` as simulated training,
+and the held-out runs (or, for a single run, held-out segments) give the RMSE and the margin.
+"""
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+
+from hocbf.barrier import Barrier
+from hocbf.chain import HOCBF
+from hocbf.errors import ConfigError, LogError
+from hocbf.safety_filter import SafetyFilter
+from hocbf.system import System
+
+from .buffer import ReplayBuffer
+from .checkpoint import save_residuals
+from .targets import differentiate
+from .trainer import TrainConfig, finish, fit_residual, new_residual, training_context
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+
+@dataclass
+class Log:
+    """A parsed log: ``t: (N,)``, ``x: (N, n)``, ``u: (N, m)``, ``run: (N,)`` (runs contiguous, time increasing)."""
+
+    t: np.ndarray
+    x: np.ndarray
+    u: np.ndarray
+    run: np.ndarray
+
+
+def column_names(system: System, state: Sequence[str] | None = None,
+                 control: Sequence[str] | None = None) -> tuple[list[str], list[str]]:
+    """State and control column names: given, else the system's ``state_names``/``control_names``, else ``x0…``."""
+    n, m = system.state_dim, system.control_dim
+    state = list(state) if state is not None else list(getattr(system, "state_names", None) or
+                                                        [f"x{i}" for i in range(n)])
+    control = list(control) if control is not None else list(getattr(system, "control_names", None) or
+                                                             [f"u{j}" for j in range(m)])
+    if len(state) != n or len(control) != m:
+        raise ConfigError(f"{system.name} needs {n} state and {m} control column names, got {state} and {control}")
+    return state, control
+
+
+def read_log(log: str | os.PathLike | pd.DataFrame, system: System, *, time: str = "t",
+             state: Sequence[str] | None = None, control: Sequence[str] | None = None,
+             run: str | None = "run") -> Log:
+    """Parse and check a log (CSV, parquet or a DataFrame); a malformed one raises `LogError` naming the row and column.
+
+    ``run`` names the optional column of recording ids (absent: one run).
+    """
+    import pandas as pd
+
+    if isinstance(log, pd.DataFrame):
+        df, where = log, "the log"
+    else:
+        path = Path(log)
+        where = str(path)
+        if not path.is_file():
+            raise LogError(f"no log file at {path}")
+        try:
+            df = pd.read_parquet(path) if path.suffix in (".parquet", ".pq") else pd.read_csv(path)
+        except Exception as exc:
+            raise LogError(f"{path} is not a readable CSV/parquet table: {exc}") from exc
+    state, control = column_names(system, state, control)
+    needed = [time, *state, *control]
+    missing = [c for c in needed if c not in df.columns]
+    if missing:
+        raise LogError(f"{where}: lacks column(s) {missing}; it has {list(df.columns)} (name them with "
+                       f"time=, state=, control=; the defaults are {needed})")
+    values = {}
+    for c in needed:
+        col = pd.to_numeric(df[c], errors="coerce").to_numpy(dtype=np.float64)
+        bad = ~np.isfinite(col)
+        if bad.any():
+            i = int(np.nonzero(bad)[0][0])
+            value = df[c].iloc[i]
+            shown = repr(value) if isinstance(value, str) else str(value)
+            raise LogError(f"{where}: row {i} column {c!r} is {shown}: every t, x, u must be a finite "
+                           f"number ({int(bad.sum())} such row(s) in that column)")
+        values[c] = col
+    if run is not None and run in df.columns:
+        labels = df[run].to_numpy()
+        starts = np.r_[True, labels[1:] != labels[:-1]]
+        run_ids = np.cumsum(starts) - 1
+        if len(np.unique(labels)) != int(run_ids.max()) + 1:
+            first = int(np.nonzero(starts)[0][np.argmax(pd.Series(labels[starts]).duplicated().to_numpy())])
+            raise LogError(f"{where}: row {first} column {run!r}: run {labels[first]!r} appears again after another "
+                           "run; keep each run's rows together")
+    else:
+        run_ids = np.zeros(len(df), dtype=np.int64)
+    t = values[time]
+    step_ok = (np.diff(t) > 0) | (np.diff(run_ids) != 0)
+    if not step_ok.all():
+        i = int(np.nonzero(~step_ok)[0][0]) + 1
+        kind = "repeats" if t[i] == t[i - 1] else "goes back from"
+        raise LogError(f"{where}: row {i} column {time!r}: time {t[i]!r} {kind} {t[i - 1]!r} at row {i - 1}; "
+                       "time must increase strictly within a run")
+    x = np.stack([values[c] for c in state], 1)
+    u = np.stack([values[c] for c in control], 1)
+    return Log(t, x, u, run_ids.astype(np.int64))
+
+
+def log_buffer(log: Log, cbfs: Sequence[HOCBF], config: TrainConfig, segments: int = 8) -> ReplayBuffer:
+    """The measured rows of every barrier; a single run is cut into ``segments`` pseudo-runs for held-out splits."""
+    buffer = ReplayBuffer(config.capacity, config.seed)
+    diff = config.differentiator()
+    runs = np.unique(log.run)
+    lengths = np.array([int((log.run == r).sum()) for r in runs])
+    B, T1 = len(runs), int(lengths.max())
+    pad = lambda a: np.full((B, T1, *a.shape[1:]), np.nan)  # noqa: E731
+    t, x, u = pad(log.t), pad(log.x), pad(log.u)
+    for b, r in enumerate(runs):
+        sel = log.run == r
+        t[b, : lengths[b]], x[b, : lengths[b]], u[b, : lengths[b]] = log.t[sel], log.x[sel], log.u[sel]
+        t[b, lengths[b] :] = log.t[sel][-1] + np.arange(1, T1 - lengths[b] + 1)  # padding, never used
+    xt = torch.from_numpy(np.nan_to_num(x).reshape(B * T1, -1))
+    tt = torch.from_numpy(t.reshape(-1))
+    for i, cbf in enumerate(cbfs):
+        h = cbf.barrier.h(xt, tt).reshape(B, T1).numpy()
+        targets = differentiate(h, t, np.nan_to_num(u[:, :-1]), lengths - 1, cbf.relative_degree, diff)
+        if len(targets) == 0:
+            need = 2 * diff.reach(cbf.relative_degree) + 1
+            raise LogError(f"the log's runs are too short to differentiate: at least {need} rows per run are "
+                           f"needed for relative degree {cbf.relative_degree}")
+        group = targets.state
+        if B == 1:  # one recording: contiguous segments stand in for runs
+            group = np.minimum(targets.step * segments // max(1, T1), segments - 1)
+        xs, ts = x[targets.state, targets.step], t[targets.state, targets.step]
+        buffer.add(xs, ts, targets.u, targets.derivs, targets.h, i, group, targets.u_lower)
+    return buffer
+
+
+def _as_cbfs(system: System, barriers: Any, K: Sequence[float] | None) -> list[HOCBF]:
+    items = barriers if isinstance(barriers, (list, tuple)) else [barriers]
+    out = []
+    for item in items:
+        if isinstance(item, HOCBF):
+            out.append(item)
+        elif isinstance(item, Barrier):
+            if K is None:
+                raise ConfigError(f"fit_log: pass K (ECBF gains) for barrier {item!r}, or an HOCBF chain")
+            out.append(HOCBF.exponential(item, system, K))
+        else:
+            raise ConfigError(f"fit_log: barriers must be Barrier or HOCBF objects, got {type(item).__name__}")
+    if not out:
+        raise ConfigError("fit_log needs at least one barrier")
+    return out
+
+
+def fit_log(log: str | os.PathLike | pd.DataFrame, system: System | SafetyFilter,
+            barriers: Barrier | HOCBF | Sequence[Barrier | HOCBF] | TrainConfig | None = None,
+            K: Sequence[float] | None = None, config: TrainConfig | None = None,
+            out: str | os.PathLike | None = None, *, time: str = "t", state: Sequence[str] | None = None,
+            control: Sequence[str] | None = None, run: str | None = "run", epochs: int | None = None) -> Path:
+    """Train one residual per barrier on a robot log, write a checkpoint (default ``residuals.pt``), return its path.
+
+    ``system`` is the nominal model and ``barriers`` HOCBFs on it, or barriers with the ECBF gains
+    ``K``; or ``system`` is a nominal `SafetyFilter` (its system and HOCBFs), as in
+    ``fit_log(log, filter, config)``. ``epochs`` passes over the log (default
+    ``config.epochs × config.rounds``, the passes simulated training makes in all). The
+    checkpoint's ``extra`` holds the held-out RMSE, the margins and the config
+    (`hocbf.learning.checkpoint.read_checkpoint`).
+    """
+    if isinstance(barriers, TrainConfig):  # fit_log(log, filter, config)
+        if config is not None:
+            raise ConfigError("fit_log got two configs (barriers= and config=)")
+        barriers, config = None, barriers
+    if isinstance(system, SafetyFilter):
+        if barriers is not None:
+            raise ConfigError("fit_log: pass either a SafetyFilter or a system with barriers, not both")
+        system, barriers = system.system, system.cbfs
+    if barriers is None:
+        raise ConfigError("fit_log needs the barriers (HOCBFs, or barriers with K) or a SafetyFilter")
+    config = config or TrainConfig()
+    out = Path(out) if out is not None else Path("residuals.pt")
+    cbfs = _as_cbfs(system, barriers, K)
+    for cbf in cbfs:
+        if cbf.system is not system and (cbf.system.name != system.name or cbf.system.params != system.params):
+            raise ConfigError(f"fit_log: {cbf} is built on {cbf.system!r}, not the given system {system!r}")
+    parsed = read_log(log, system, time=time, state=state, control=control, run=run)
+    passes = epochs if epochs is not None else config.epochs * config.rounds
+    with training_context(config.num_threads, quiet=not config.progress):
+        buffer = log_buffer(parsed, cbfs, config)
+        ids = buffer.trajectory_ids()
+        if len(ids) < 2:
+            raise LogError("the log is too short to hold out data for the RMSE and the margin")
+        k = min(len(ids) - 1, max(1, math.ceil(config.calib_fraction * len(ids))))
+        calib = np.sort(np.random.default_rng(config.seed).permutation(ids)[:k])
+        train_ids = np.setdiff1d(ids, calib)
+        fitted = TrainConfig(**{**config.to_dict(), "epochs": passes})
+        models = []
+        for i, cbf in enumerate(cbfs):
+            model = new_residual(cbf, config, config.seed + 1000 * (i + 1))
+            fit_residual(model, cbf, buffer.rows(i, train_ids), fitted, seed=config.seed)
+            models.append(model)
+        rmse, margins = finish(cbfs, models, buffer, calib, config)
+    extra = {"source": "fit_log", "rows": len(buffer), "rmse": rmse, "margins": margins, "config": config.to_dict(),
+             "epochs": passes}
+    return save_residuals(out, models, extra)

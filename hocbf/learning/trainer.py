@@ -1,0 +1,331 @@
+"""`train_residuals`: Algorithm 1 of the paper in rounds — roll out, measure, fit, repeat.
+
+Each round rolls a batch of real-system trajectories out under the filter with the current
+residuals (plus exploration noise on the nominal control), differentiates ``h`` along them,
+appends the rows to the replay buffer and fits one residual per barrier on the whole buffer.
+A held-out set of trajectories measures the RMSE and calibrates the margin.
+"""
+from __future__ import annotations
+
+import contextlib
+import importlib
+import logging
+import math
+import time
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from hocbf.chain import HOCBF
+from hocbf.errors import ConfigError
+from hocbf.residual import ORDERS
+from hocbf.safety_filter import SafetyFilter
+from hocbf.simulate import simulate
+from hocbf.system import System
+
+from .buffer import ReplayBuffer
+from .exploration import ExplorationNoise
+from .margin import SCOPES, calibrate_margin
+from .mlp import ACTIVATIONS, DTYPES, MLPResidual
+from .targets import METHODS, Differentiator, differentiate
+
+MARGINS = ("conformal", "off")
+
+
+@dataclass
+class TrainConfig:
+    """Settings of a residual training (the defaults are the paper's experiment: 40 trajectories, 2×200 tanh).
+
+    Rollouts: ``trajectories`` in ``rounds`` batches of at most ``steps`` steps of ``dt``, with
+    ``exploration_std`` Gaussian noise on the nominal control. Fitting: ``epochs`` per round over
+    the whole buffer (more on a small buffer, to make at least ``min_steps`` optimizer steps),
+    ``batch_size``, Adam (``lr``, ``weight_decay``) with a cosine decay to
+    ``lr·min_lr_ratio``. Targets: ``diff_method`` (``"central"``/``"savgol"``), ``diff_step``,
+    ``diff_window``, ``diff_degree``. Margin: ``"conformal"`` (calibrated at ``margin_quantile`` on
+    the ``margin_near`` fraction of held-out rows nearest the boundary, per trajectory or per row by
+    ``margin_scope``) or ``"off"`` (the paper);
+    ``calib_fraction`` of the trajectories are held out for it and for the RMSE. Lightning:
+    ``accelerator`` (``"cpu"``, ``"auto"``, …), ``devices``, ``strategy``, ``progress`` (bar);
+    ``num_threads`` torch threads while training (``None``: leave as is).
+    """
+
+    trajectories: int = 40
+    rounds: int = 4
+    steps: int = 1000
+    dt: float = 0.2
+    exploration_std: float = 0.3
+    hidden: tuple[int, ...] = (200, 200)
+    activation: str = "tanh"
+    dtype: str = "float32"
+    epochs: int = 20
+    min_steps: int = 300
+    batch_size: int = 1024
+    lr: float = 5e-3
+    weight_decay: float = 0.0
+    min_lr_ratio: float = 0.01
+    orders: str = "all"
+    margin: str = "conformal"
+    margin_quantile: float = 0.95
+    margin_near: float = 0.25
+    margin_scope: str = "trajectory"
+    calib_fraction: float = 0.25
+    diff_method: str = "central"
+    diff_step: int = 1
+    diff_window: int | None = None
+    diff_degree: int | None = None
+    capacity: int = 1_000_000
+    seed: int = 0
+    accelerator: str = "cpu"
+    devices: int | str = 1
+    strategy: str = "auto"
+    num_threads: int | None = 1
+    progress: bool = False
+
+    def __post_init__(self) -> None:
+        self.hidden = tuple(int(w) for w in self.hidden)
+        positive_ints = ("trajectories", "rounds", "steps", "epochs", "min_steps", "batch_size", "capacity")
+        for name in positive_ints:
+            value = getattr(self, name)
+            if isinstance(value, bool) or int(value) != value or value < 1:
+                raise ConfigError(f"TrainConfig.{name} must be an integer >= 1, got {value!r}")
+        if self.rounds > self.trajectories:
+            raise ConfigError(f"TrainConfig.rounds ({self.rounds}) cannot exceed trajectories ({self.trajectories})")
+        for name in ("dt", "lr"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)!r}")
+        for name in ("exploration_std", "weight_decay"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)!r}")
+        checks: list[tuple[str, bool, str]] = [
+            ("orders", self.orders in ORDERS, f"one of {ORDERS}"),
+            ("margin", self.margin in MARGINS, f"one of {MARGINS}"),
+            ("margin_scope", self.margin_scope in SCOPES, f"one of {SCOPES}"),
+            ("diff_method", self.diff_method in METHODS, f"one of {METHODS}"),
+            ("activation", self.activation in ACTIVATIONS, f"one of {sorted(ACTIVATIONS)}"),
+            ("dtype", self.dtype in DTYPES, f"one of {sorted(DTYPES)}"),
+            ("margin_quantile", 0 < self.margin_quantile < 1, "in (0, 1)"),
+            ("margin_near", 0 < self.margin_near <= 1, "in (0, 1]"),
+            ("calib_fraction", 0 < self.calib_fraction < 1, "in (0, 1): held-out trajectories are needed "
+                                                            "for the RMSE and the margin"),
+            ("min_lr_ratio", 0 <= self.min_lr_ratio <= 1, "in [0, 1]"),
+            ("hidden", len(self.hidden) >= 1 and min(self.hidden) >= 1, "a non-empty list of widths >= 1"),
+            ("num_threads", self.num_threads is None or int(self.num_threads) >= 1, "None or >= 1"),
+        ]
+        for name, ok, want in checks:
+            if not ok:
+                raise ConfigError(f"TrainConfig.{name} must be {want}, got {getattr(self, name)!r}")
+        self.differentiator()  # validates step/window/degree
+
+    def differentiator(self) -> Differentiator:
+        """The target differentiation settings."""
+        return Differentiator(self.diff_method, self.diff_step, self.diff_window, self.diff_degree)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The settings as a plain dict (``TrainConfig(**d)`` rebuilds it)."""
+        out = asdict(self)
+        out["hidden"] = list(self.hidden)
+        return out
+
+
+@dataclass
+class TrainResult:
+    """What a training returns: one residual per barrier (margin set when ``config.margin`` is on),
+    the replay ``buffer``, wall ``seconds``, per-barrier held-out ``rmse`` of ``h^(r)`` (``"learned"``
+    and ``"nominal"`` against the measured targets, and ``"rows"``), the applied ``margins``, and the
+    held-out ``calibration`` trajectory ids."""
+
+    residuals: list[MLPResidual]
+    buffer: ReplayBuffer
+    seconds: float
+    rmse: list[dict[str, float]]
+    margins: list[float]
+    config: TrainConfig = field(default_factory=TrainConfig)
+    calibration: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+    @property
+    def residual_rmse(self) -> float:
+        """The learned held-out ``h^(r)`` RMSE, averaged over barriers."""
+        return float(np.mean([r["learned"] for r in self.rmse]))
+
+
+@contextlib.contextmanager
+def training_context(num_threads: int | None, quiet: bool = True) -> Iterator[None]:
+    """Set torch's thread count and silence Lightning's banners for a block, then restore both (and determinism)."""
+    importlib.import_module("lightning.pytorch")  # it configures its loggers on import: set their levels after
+
+    threads = torch.get_num_threads()
+    deterministic = torch.are_deterministic_algorithms_enabled()
+    loggers = [logging.getLogger(n) for n in ("lightning.pytorch", "lightning.fabric", "pytorch_lightning")]
+    levels = [lg.level for lg in loggers]
+    try:
+        if num_threads is not None:
+            torch.set_num_threads(int(num_threads))
+        if quiet:
+            for lg in loggers:
+                lg.setLevel(logging.WARNING)
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", message=".*does not have many workers.*")
+            warnings.filterwarnings("ignore", message=".*number of training batches.*")
+            warnings.filterwarnings("ignore", message=".*GPU available but not used.*")
+            warnings.filterwarnings("ignore", message=".*treespec, LeafSpec.*")
+            yield
+    finally:
+        torch.set_num_threads(threads)
+        torch.use_deterministic_algorithms(deterministic)
+        for lg, level in zip(loggers, levels):
+            lg.setLevel(level)
+
+
+def make_trainer(config: TrainConfig, epochs: int | None = None, validate: bool = False, **overrides: Any):
+    """A Lightning ``Trainer`` for ``config``: no logger or checkpoints, deterministic, the configured devices."""
+    import lightning as L
+
+    settings: dict[str, Any] = dict(
+        max_epochs=config.epochs if epochs is None else epochs, accelerator=config.accelerator,
+        devices=config.devices, strategy=config.strategy, logger=False, enable_checkpointing=False,
+        enable_progress_bar=config.progress, enable_model_summary=False, deterministic=True,
+        num_sanity_val_steps=0, limit_val_batches=1.0 if validate else 0)
+    settings.update(overrides)
+    return L.Trainer(**settings)
+
+
+def residual_targets(cbf: HOCBF, rows: dict[str, Tensor]) -> tuple[dict[str, Tensor], Tensor]:
+    """The training columns (``x, t, u, u_lower, targets, nominal, gain``) and the measured-minus-nominal
+    remainder ``(N, r)`` (the nominal gain times each order's paired control removed)."""
+    from .datamodule import nominal_columns
+
+    with torch.no_grad():
+        nominal = nominal_columns(cbf.jet(rows["x"], rows["t"]))
+    data = {k: rows[k] for k in ("x", "t", "u", "u_lower", "targets")} | nominal
+    paired = torch.cat([data["u_lower"], data["u"][:, None]], dim=1)  # (N, r, m)
+    residual = data["targets"] - data["nominal"] - (data["gain"][:, None] * paired).sum(-1)
+    return data, residual
+
+
+def fit_residual(model: MLPResidual, cbf: HOCBF, rows: dict[str, Tensor], config: TrainConfig, *,
+                 standardize: bool = True, seed: int = 0) -> None:
+    """Fit ``model`` on measured ``rows`` (``x, t, u, targets``) of ``cbf``'s barrier with Lightning; in place.
+
+    ``config.epochs`` passes over the rows, or more to make ``config.min_steps`` optimizer steps.
+    """
+    from .datamodule import ReplayDataModule
+    from .lightning_module import ResidualLearner
+
+    data, residual = residual_targets(cbf, rows)
+    if standardize:
+        model.set_standardization(data["x"], data["t"], data["u"], residual)
+    dm = ReplayDataModule(data, batch_size=config.batch_size, val_fraction=0.0, seed=seed)
+    learner = ResidualLearner(model, lr=config.lr, weight_decay=config.weight_decay, min_lr_ratio=config.min_lr_ratio)
+    batches = math.ceil(len(data["x"]) / config.batch_size)
+    epochs = max(config.epochs, math.ceil(config.min_steps / batches))
+    make_trainer(config, epochs=epochs).fit(learner, datamodule=dm)
+    model.cpu()
+
+
+@torch.no_grad()
+def heldout_rmse(cbf: HOCBF, model: MLPResidual, rows: dict[str, Tensor]) -> dict[str, float]:
+    """RMSE of the learned and the nominal ``h^(r)`` against the measured targets on ``rows``."""
+    from .lightning_module import corrected_derivatives
+
+    data, _ = residual_targets(cbf, rows)
+    learned = corrected_derivatives(model, data)[:, -1]
+    nominal = data["nominal"][:, -1] + (data["gain"] * data["u"]).sum(-1)
+    target = data["targets"][:, -1]
+    rms = lambda e: float(e.pow(2).mean().sqrt())  # noqa: E731
+    return {"learned": rms(learned - target), "nominal": rms(nominal - target), "rows": int(len(target))}
+
+
+def new_residual(cbf: HOCBF, config: TrainConfig, seed: int) -> MLPResidual:
+    """A fresh `MLPResidual` for ``cbf``, initialized from ``seed`` (the global RNG is left alone)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return MLPResidual.for_hocbf(cbf, orders=config.orders, hidden=config.hidden, activation=config.activation,
+                                     dtype=config.dtype)
+
+
+def split_counts(total: int, parts: int) -> list[int]:
+    """``total`` as ``parts`` near-equal counts (the larger first)."""
+    base, extra = divmod(total, parts)
+    return [base + (i < extra) for i in range(parts)]
+
+
+def finish(cbfs: Sequence[HOCBF], models: list[MLPResidual], buffer: ReplayBuffer, calib: np.ndarray,
+           config: TrainConfig) -> tuple[list[dict[str, float]], list[float]]:
+    """Held-out RMSE per barrier and the calibrated margins, set on the models (0 when ``margin="off"``)."""
+    rmse, margins = [], []
+    for i, (cbf, model) in enumerate(zip(cbfs, models)):
+        rows = buffer.rows(i, calib)
+        if len(rows["x"]) == 0:
+            raise ConfigError(f"no held-out rows for barrier {i} ({cbf.barrier.name}): the calibration trajectories "
+                              "were too short to differentiate; raise steps or calib_fraction")
+        rmse.append(heldout_rmse(cbf, model, rows))
+        eps = 0.0
+        if config.margin == "conformal":
+            eps = calibrate_margin(cbf, model.without_margin(), rows, config.margin_quantile, config.margin_near,
+                                   config.margin_scope)
+        model.margin.fill_(eps)
+        model.use_margin = True
+        margins.append(eps)
+    return rmse, margins
+
+
+def _fast(filt: SafetyFilter) -> dict[str, bool]:
+    """The filter's ``fast`` (generated-code) setting, where the core has one."""
+    return {"fast": True} if getattr(filt, "fast", False) else {}
+
+
+def train_residuals(real: System, nominal_filter: SafetyFilter, sample_starts: Callable[[int, torch.Generator], Tensor],
+                    config: TrainConfig | None = None, goal: Callable[[Tensor], Tensor] | None = None,
+                    t0: float = 0.0) -> TrainResult:
+    """Learn one residual per barrier of ``nominal_filter`` from rollouts of ``real`` (paper Algorithm 1, in rounds).
+
+    ``sample_starts(n, generator) → (n, state_dim)`` draws start states; ``goal(x) → (B,)`` bool
+    stops a rollout once reached. Deterministic under ``config.seed``.
+    """
+    config = config or TrainConfig()
+    if real.state_dim != nominal_filter.system.state_dim or real.control_dim != nominal_filter.system.control_dim:
+        raise ConfigError(f"the real system {real!r} and the filter's nominal {nominal_filter.system!r} differ in "
+                          "state or control dimension")
+    start = time.perf_counter()
+    cbfs, diff = nominal_filter.cbfs, config.differentiator()
+    counts = split_counts(config.trajectories, config.rounds)
+    with training_context(config.num_threads, quiet=not config.progress):
+        starts_gen = torch.Generator().manual_seed(config.seed)
+        noise_gen = torch.Generator().manual_seed(config.seed + 1)
+        models = [new_residual(cbf, config, config.seed + 1000 * (i + 1)) for i, cbf in enumerate(cbfs)]
+        buffer = ReplayBuffer(config.capacity, config.seed)
+        n_calib = min(config.trajectories - 1, max(1, math.ceil(config.calib_fraction * config.trajectories)))
+        calib = np.sort(np.random.default_rng(config.seed).permutation(config.trajectories)[:n_calib])
+        fitted = [False] * len(cbfs)
+        for k, n in enumerate(counts):
+            residuals = None if k == 0 else [m.without_margin() for m in models]
+            explore = ExplorationNoise(nominal_filter.controller, config.exploration_std, noise_gen)
+            filt = SafetyFilter(nominal_filter.system, cbfs, explore, nominal_filter.solver, residuals,
+                                **_fast(nominal_filter))
+            x0 = sample_starts(n, starts_gen)
+            with torch.no_grad():
+                traj = simulate(real, filt, x0, config.dt, config.steps, t0=t0, goal=goal,
+                                stop_on_goal=goal is not None, check_start=False)
+            ids = buffer.new_trajectory_ids(n)
+            for i, cbf in enumerate(cbfs):
+                targets = differentiate(traj.h[..., i].numpy(), traj.t.numpy(), traj.u.numpy(), traj.steps.numpy(),
+                                        cbf.relative_degree, diff)
+                buffer.add_trajectory(traj, targets, i, ids)
+            train_ids = np.setdiff1d(buffer.trajectory_ids(), calib)
+            for i, (cbf, model) in enumerate(zip(cbfs, models)):
+                rows = buffer.rows(i, train_ids)
+                if len(rows["x"]) == 0:
+                    continue  # every rollout so far is held out or too short; the next round has data
+                fit_residual(model, cbf, rows, config, standardize=not fitted[i], seed=config.seed + k)
+                fitted[i] = True
+        if not all(fitted):
+            bad = [cbf.barrier.name for cbf, ok in zip(cbfs, fitted) if not ok]
+            raise ConfigError(f"no training rows for {bad}: every rollout was too short to differentiate "
+                              f"(fewer than {2 * diff.reach(max(c.relative_degree for c in cbfs)) + 1} samples)")
+        rmse, margins = finish(cbfs, models, buffer, calib, config)
+    return TrainResult(models, buffer, time.perf_counter() - start, rmse, margins, config, calib)

@@ -1,0 +1,123 @@
+"""The output folder of a study run: results table (CSV + Parquet), manifest, trajectories, all written atomically.
+
+    OUT/study.json                 what ran: study name, source, fingerprint, the (quick-merged) TOML
+    OUT/results.csv, .parquet      one row per (cell, method), rewritten after each cell
+    OUT/trajectories/cell-NNN.npz  the rollouts of cell NNN per method (for `hocbf plot`)
+    OUT/figures/                   written by `hocbf plot`
+"""
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from .. import __version__
+from ..errors import ConfigError
+from .config import StudyConfig
+
+#: columns that measure time: they differ between runs, everything else is bit-for-bit reproducible
+TIMING_COLUMNS = ("train_seconds", "eval_seconds")
+#: what the printed table shows (the files hold every column)
+SHOWN_COLUMNS = ("cell", "method", "trajectories", "unsafe", "safe_rate", "safe_rate_tol", "goal_rate", "min_h",
+                 "median_min_h", "qp_infeasible", "residual_rmse", "train_seconds", "eval_seconds")
+
+MANIFEST, CSV, PARQUET, TRAJECTORIES = "study.json", "results.csv", "results.parquet", "trajectories"
+
+
+def atomic_write(path: Path, write: Callable[[Any], None], binary: bool = True) -> None:
+    """Write ``path`` through ``write(file)`` into a temporary file beside it, then `os.replace`."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb" if binary else "w") as fh:
+            write(fh)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_results(table: pd.DataFrame, out: Path) -> None:
+    """``OUT/results.csv`` and ``OUT/results.parquet``, each replaced atomically."""
+    atomic_write(out / CSV, lambda fh: table.to_csv(fh, index=False), binary=False)
+    atomic_write(out / PARQUET, lambda fh: table.to_parquet(fh, index=False))
+
+
+def read_results(out: Path) -> pd.DataFrame | None:
+    """The results table of ``out`` (``None`` if there is none yet)."""
+    path = Path(out) / PARQUET
+    if not path.exists():
+        return None
+    return pd.read_parquet(path)
+
+
+def write_manifest(out: Path, config: StudyConfig) -> None:
+    """``OUT/study.json``: what produced the results."""
+    data = {"study": config.name, "source": config.source, "fingerprint": config.fingerprint,
+            "quick": config.quick, "hocbf": __version__, "config": config.raw}
+    atomic_write(out / MANIFEST, lambda fh: json.dump(data, fh, indent=1, sort_keys=True, default=str), binary=False)
+
+
+def read_manifest(out: Path) -> dict[str, Any] | None:
+    """``OUT/study.json`` as a dict (``None`` if absent)."""
+    path = Path(out) / MANIFEST
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ConfigError(f"{path} is not valid JSON ({exc}); it is written by `hocbf run`") from None
+
+
+def trajectory_path(out: Path, cell_index: int) -> Path:
+    return Path(out) / TRAJECTORIES / f"cell-{cell_index:03d}.npz"
+
+
+def save_trajectories(out: Path, cell_index: int, data: Mapping[str, Mapping[str, np.ndarray]]) -> None:
+    """``data[method][key]`` arrays of one cell into ``OUT/trajectories/cell-NNN.npz`` (atomic)."""
+    flat = {f"{method}/{key}": value for method, arrays in data.items() for key, value in arrays.items()}
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **flat)
+    atomic_write(trajectory_path(out, cell_index), lambda fh: fh.write(buffer.getvalue()))
+
+
+def load_trajectories(out: Path, cell_index: int) -> dict[str, dict[str, np.ndarray]]:
+    """The arrays `save_trajectories` wrote, by method (empty if the file is missing)."""
+    path = trajectory_path(out, cell_index)
+    if not path.exists():
+        return {}
+    result: dict[str, dict[str, np.ndarray]] = {}
+    with np.load(path) as npz:
+        for name in npz.files:
+            method, key = name.split("/", 1)
+            result.setdefault(method, {})[key] = npz[name]
+    return result
+
+
+def reproducible(table: pd.DataFrame) -> pd.DataFrame:
+    """The table without its timing columns (what two runs of the same study share bit for bit)."""
+    return table.drop(columns=[c for c in TIMING_COLUMNS if c in table.columns])
+
+
+def format_table(table: pd.DataFrame) -> str:
+    """The results table as text (the main columns; rates as fractions)."""
+    cols = [c for c in SHOWN_COLUMNS if c in table.columns]
+    shown = table[cols].copy()
+    for col in ("safe_rate", "safe_rate_tol", "goal_rate"):
+        if col in shown:
+            shown[col] = shown[col].map(lambda v: f"{v:.0%}" if pd.notna(v) else "")
+    for col in ("train_seconds", "eval_seconds"):
+        if col in shown:
+            shown[col] = shown[col].map(lambda v: f"{v:.1f}" if pd.notna(v) else "")
+    for col in ("min_h", "median_min_h", "residual_rmse"):
+        if col in shown:
+            shown[col] = shown[col].map(lambda v: f"{v:.4g}" if pd.notna(v) else "-")
+    return shown.to_string(index=False)

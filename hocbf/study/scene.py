@@ -1,0 +1,113 @@
+"""`Scene`: the objects a study file describes, built for one sweep cell (nominal and real model)."""
+from __future__ import annotations
+
+import inspect
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any
+
+from ..barrier import Barrier
+from ..chain import HOCBF
+from ..controller import Controller
+from ..errors import ConfigError, HocbfError
+from ..goal import BoxGoal
+from ..qp import QPBackend
+from ..registry import lookup, make_barrier, make_controller, make_solver, make_system
+from ..safety_filter import SafetyFilter
+from ..system import System
+from .config import BarrierSpec, Cell, StudyConfig
+from .sampler import Sampler, make_sampler
+
+
+@dataclass
+class Scene:
+    """One cell's nominal and real systems, barriers, HOCBFs (on the nominal), controller, goal and samplers."""
+
+    config: StudyConfig
+    cell: Cell
+    nominal: System
+    real: System
+    barriers: list[Barrier]
+    cbfs: list[HOCBF]
+    controller: Controller
+    goal: BoxGoal | None
+    train_sampler: Sampler
+    eval_sampler: Sampler
+    solver: QPBackend
+
+    @cached_property
+    def nominal_filter(self) -> SafetyFilter:
+        """The filter on the nominal model (no residual)."""
+        return SafetyFilter(self.nominal, self.cbfs, self.controller, self.solver, **self._fast)
+
+    @cached_property
+    def oracle_filter(self) -> SafetyFilter:
+        """The filter built on the real model (same controller and solver): what perfect learning gives."""
+        specs = self.config.barriers_of(self.cell)
+        cbfs = [_hocbf(spec, bar, self.real, self.config.source, spec.where)
+                for spec, bar in zip(specs, self.barriers)]
+        return SafetyFilter(self.real, cbfs, self.controller, self.solver, **self._fast)
+
+    @property
+    def _fast(self) -> dict[str, bool]:
+        return {"fast": True} if self.config.solver.fast else {}
+
+
+def build_system(config: StudyConfig) -> System:
+    """The nominal system of the study."""
+    spec = config.system
+    kwargs: dict[str, Any] = dict(spec.params)
+    if spec.control_bounds != "default":
+        kwargs["control_bounds"] = spec.control_bounds
+    return _guard(config.source, "system", lambda: make_system(spec.name, **kwargs))
+
+
+def build_barriers(config: StudyConfig, cell: Cell) -> list[Barrier]:
+    """The barriers of ``cell`` (its scenario's or the study's)."""
+    return [_guard(config.source, spec.where, lambda s=spec: make_barrier(s.name, **s.params))
+            for spec in config.barriers_of(cell)]
+
+
+def build_scene(config: StudyConfig, cell: Cell) -> Scene:
+    """Build every object of ``cell``; a plugin's error names the file and the table it came from."""
+    src = config.source
+    nominal = build_system(config)
+    real = _guard(src, f"sweep (cell {cell.name!r})", lambda: nominal.with_params(**cell.params))
+    barriers = build_barriers(config, cell)
+    cbfs = [_hocbf(spec, bar, nominal, src, spec.where)
+            for spec, bar in zip(config.barriers_of(cell), barriers)]
+    controller = _guard(src, "controller", lambda: _controller(config, nominal))
+    solver = _guard(src, "solver", lambda: make_solver(config.solver.name, policy=config.solver.policy,
+                                                       **config.solver.params))
+    goal = None if config.goal is None else BoxGoal(config.goal.center, config.goal.half_width, config.goal.position)
+    train_sampler, eval_sampler = make_sampler(config.sampler, nominal.state_dim,
+                                               None if config.goal is None else config.goal.center, src)
+    return Scene(config, cell, nominal, real, barriers, cbfs, controller, goal, train_sampler, eval_sampler, solver)
+
+
+def _controller(config: StudyConfig, system: System) -> Controller:
+    spec = config.controller
+    factory = lookup("controllers", spec.name)
+    try:
+        takes_system = "system" in inspect.signature(factory).parameters
+    except (TypeError, ValueError):
+        takes_system = True
+    params = {"system": system, **spec.params} if takes_system else dict(spec.params)
+    return make_controller(spec.name, **params)
+
+
+def _hocbf(spec: BarrierSpec, barrier: Barrier, system: System, source: str, where: str) -> HOCBF:
+    kwargs = {} if spec.relative_degree is None else {"relative_degree": spec.relative_degree}
+    if spec.K is not None:
+        return _guard(source, where, lambda: HOCBF.exponential(barrier, system, spec.K, **kwargs))
+    return _guard(source, where, lambda: HOCBF(barrier, system, spec.alphas, spec.c, **kwargs))
+
+
+def _guard(source: str, where: str, build):
+    """Run ``build()``; a hocbf error or a bad keyword becomes a `ConfigError` naming ``source`` and ``where``."""
+    try:
+        return build()
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {where}: {exc}") from exc
+    except HocbfError as exc:
+        raise ConfigError(f"{source}: {where}: {type(exc).__name__}: {exc}") from exc

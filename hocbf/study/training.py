@@ -1,0 +1,70 @@
+"""The study's call into `hocbf.learning`: one residual training per cell and `Training` variant."""
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from ..errors import ConfigError
+from ..residual import ResidualModel
+from .methods import Training
+from .scene import Scene
+
+
+@dataclass
+class Trained:
+    """The residuals of one training (one per barrier), its wall ``seconds``, held-out ``rmse`` and ``margin``
+    (both averaged over barriers)."""
+
+    residuals: list[ResidualModel]
+    seconds: float
+    rmse: float
+    margin: float
+
+
+def train_config(scene: Scene, training: Training) -> Any:
+    """The `TrainConfig` of ``scene``'s study for ``training``: the ``[train]`` table over the study's
+    ``dt``, ``steps`` and ``seed``, with the variant's ``orders`` and ``margin``."""
+    from ..learning import TrainConfig
+
+    config = scene.config
+    fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    defaults = {"dt": config.integration.dt, "steps": config.integration.steps, "seed": config.seed,
+                "progress": False}
+    settings = {k: v for k, v in defaults.items() if k in fields}
+    unknown = sorted(set(config.train) - fields)
+    if unknown:  # the study was loaded before hocbf.learning could check it
+        raise ConfigError(f"{config.source}: train.{unknown[0]}: unknown key; [train] takes the fields of "
+                          f"hocbf.learning.TrainConfig: {', '.join(sorted(fields))}")
+    settings.update(config.train)
+    settings.update(orders=training.orders, margin=training.margin)
+    try:
+        return TrainConfig(**settings)
+    except ConfigError as exc:
+        raise ConfigError(f"{config.source}: [train]: {exc}") from exc
+
+
+def train(scene: Scene, training: Training) -> Trained:
+    """Train the residuals of every barrier of ``scene`` on its real system (paper Algorithm 1)."""
+    from ..learning import train_residuals
+
+    cfg = train_config(scene, training)
+    start = time.perf_counter()
+    result = train_residuals(scene.real, scene.nominal_filter, scene.train_sampler, cfg, goal=scene.goal,
+                             t0=scene.config.integration.t0)
+    seconds = float(getattr(result, "seconds", time.perf_counter() - start))
+    return Trained(list(result.residuals), seconds, _mean_rmse(result.rmse), _mean(result.margins))
+
+
+def _mean(values: Any) -> float:
+    values = [float(v) for v in (values or [])]
+    return sum(values) / len(values) if values else math.nan
+
+
+def _mean_rmse(rmse: Any) -> float:
+    """The learned held-out RMSE averaged over barriers (entries are dicts with ``"learned"`` or numbers)."""
+    if isinstance(rmse, (int, float)):
+        return float(rmse)
+    return _mean([r["learned"] if isinstance(r, dict) else r for r in (rmse or [])])
