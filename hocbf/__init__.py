@@ -18,11 +18,23 @@ from .system import System
 
 __version__ = "0.1.0"
 
+#: learning names re-exported lazily (Lightning is imported only when they are used)
+_LEARNING = ("MLPResidual", "ReplayBuffer", "ReplayDataModule", "ResidualLearner", "TrainConfig", "TrainResult",
+             "train_residuals", "fit_log")
+
+
+def __getattr__(name: str):
+    if name in _LEARNING:
+        from . import learning
+
+        return getattr(learning, name)
+    raise AttributeError(f"module 'hocbf' has no attribute {name!r}")
+
 __all__ = [
     "Barrier", "BoxGoal", "CheckpointError", "ClassK", "ConfigError", "Controller", "Cubic", "FilterResult",
     "FunctionClassK", "HOCBF", "HocbfError", "INFEASIBLE", "InfeasibleError", "Jet", "Linear", "LogError",
     "NonFiniteError", "OPTIMAL", "Power", "QPBackend", "QPProblem", "QPResult", "RelativeDegreeError",
     "Remainder", "ResidualModel", "SafetyFilter", "ShapeError", "System", "Trajectory", "UnknownPluginError",
     "ZeroResidual", "detect_relative_degree", "make", "make_barrier", "make_controller", "make_solver",
-    "make_system", "plugins", "register", "rk4_step", "simulate",
+    "make_system", "plugins", "register", "rk4_step", "simulate", *_LEARNING,
 ]
