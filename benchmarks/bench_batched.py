@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from problems import cbfpy_filter, cbfpy_reason, numpy_qpsolvers_step, states, unicycle_filter
+from problems import peer_errors, cbfpy_filter, cbfpy_reason, numpy_qpsolvers_step, states, unicycle_filter
 
 from hocbf.fastpath import compile_filter, compiler
 
@@ -47,7 +47,7 @@ def test_batched_cbfpy(benchmark, B):
     got = np.asarray(batched(z).block_until_ready())[:, 0]
     benchmark.group = f"2-batched-B{B:.0e}"
     benchmark.extra_info = {"states": B, "peer": "cbfpy 0.1 jit(vmap)",
-                            "max_error_vs_autodiff": float(np.abs(got - unicycle_filter()(x, t).numpy()[:, 0]).max())}
+                            **peer_errors(got, x)}
     benchmark.pedantic(lambda: batched(z).block_until_ready(), rounds=5, iterations=1, warmup_rounds=1)
 
 

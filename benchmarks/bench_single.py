@@ -5,14 +5,15 @@ the autodiff filter; side by side, a numpy + qpsolvers user and cbfpy (when inst
 """
 from __future__ import annotations
 
+import os
 import shutil
 import tempfile
-import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
-from problems import cbfpy_filter, cbfpy_reason, numpy_qpsolvers_step, states, unicycle_filter
+from problems import peer_errors, cbfpy_filter, cbfpy_reason, numpy_qpsolvers_step, states, unicycle_filter
 
 from hocbf.fastpath import cbuild, compile_filter, compiler
 
@@ -50,7 +51,7 @@ def test_single_numpy_qpsolvers(benchmark):
     x = states(1)[0][0].numpy()
     benchmark.group = GROUP
     benchmark.extra_info = {"states": 1, "peer": "numpy + qpsolvers (daqp), hand-derived Lie derivatives",
-                            "max_error_vs_autodiff": float(np.abs(got - _exact(xs)).max())}
+                            **peer_errors(got, xs)}
     benchmark(numpy_qpsolvers_step, x)
 
 
@@ -65,53 +66,59 @@ def test_single_cbfpy(benchmark):
     step(z).block_until_ready()
     benchmark.group = GROUP
     benchmark.extra_info = {"states": 1, "peer": "cbfpy 0.1 (JAX jit, qpax, solver_tol 1e-3)",
-                            "max_error_vs_autodiff": float(np.abs(got - _exact(xs)).max())}
+                            **peer_errors(got, xs)}
     benchmark(lambda: step(z).block_until_ready())
 
 
-def _setup(cold: bool) -> float:
-    """Seconds from a new filter to its first filtered state (cold: an empty kernel cache)."""
-    cache = tempfile.mkdtemp(prefix="hocbf-bench-")
-    old, cbuild._loaded = cbuild._loaded, {}
-    import os
+class _Cache:
+    """A fresh kernel cache folder for one set-up measurement (and the in-process library table)."""
 
-    saved = os.environ.get("HOCBF_CACHE_DIR")
-    os.environ["HOCBF_CACHE_DIR"] = cache
-    try:
-        if not cold:
-            compile_filter(unicycle_filter())
-            cbuild._loaded = {}
-        x, t = states(1)
-        start = time.perf_counter()
-        compile_filter(unicycle_filter())(x, t)
-        return time.perf_counter() - start
-    finally:
-        cbuild._loaded = old
-        if saved is None:
-            os.environ.pop("HOCBF_CACHE_DIR")
-        else:
-            os.environ["HOCBF_CACHE_DIR"] = saved
-        shutil.rmtree(cache, ignore_errors=True)
+    def __init__(self) -> None:
+        self.saved = (os.environ.get("HOCBF_CACHE_DIR"), cbuild._loaded)
+
+    def __enter__(self) -> str:
+        self.folder = tempfile.mkdtemp(prefix="hocbf-bench-")
+        os.environ["HOCBF_CACHE_DIR"], cbuild._loaded = self.folder, {}
+        return self.folder
+
+    def __exit__(self, *exc) -> None:
+        env, cbuild._loaded = self.saved
+        os.environ.pop("HOCBF_CACHE_DIR") if env is None else os.environ.__setitem__("HOCBF_CACHE_DIR", env)
+        shutil.rmtree(self.folder, ignore_errors=True)
 
 
 @pytest.mark.parametrize("cache", ["cold", "warm"])
 def test_setup_fast(benchmark, cache):
-    benchmark.group = "1-setup"
-    benchmark.extra_info = {"states": 1, "target": {"max_seconds": 2.0}, "cache": cache,
-                            "note": "HOCBF construction excluded; trace + codegen + (cold) gcc + validation + first call"}
-    benchmark.pedantic(_setup, args=(cache == "cold",), rounds=3, iterations=1)
+    """From a built `SafetyFilter` to its first fast step: trace, codegen, (cold) gcc, load, validate, call."""
+    x, t = states(1)
+    with _Cache():
+        if cache == "warm":
+            compile_filter(unicycle_filter())  # the library is on disk now
+
+        def fresh():
+            cbuild._loaded = {}
+            return (unicycle_filter(),), {}
+
+        def first_call(filt):
+            if cache == "cold":
+                for lib in Path(os.environ["HOCBF_CACHE_DIR"]).glob("*.so"):
+                    lib.unlink()
+            compile_filter(filt)(x, t)
+
+        benchmark.group = "1-setup"
+        benchmark.extra_info = {"states": 1, "target": {"max_seconds": 2.0}, "cache": cache}
+        benchmark.pedantic(first_call, setup=fresh, rounds=3, iterations=1)
 
 
 def test_setup_autodiff(benchmark):
     x, t = states(1)
 
-    def first_call():
-        filt = unicycle_filter()
-        return filt(x, t)
+    def fresh():
+        return (unicycle_filter(),), {}
 
     benchmark.group = "1-setup"
-    benchmark.extra_info = {"states": 1, "baseline": True, "note": "filter construction + first call"}
-    benchmark.pedantic(first_call, rounds=3, iterations=1)
+    benchmark.extra_info = {"states": 1, "baseline": True, "note": "the autodiff filter's first call"}
+    benchmark.pedantic(lambda filt: filt(x, t), setup=fresh, rounds=3, iterations=1)
 
 
 def test_setup_cbfpy(benchmark):

@@ -12,7 +12,6 @@ import json
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import pytest
@@ -61,8 +60,7 @@ def test_study_experiment3(benchmark, fast, trainer):
         facts.update(_study(fast, trainer))
 
     benchmark.group = "5-study-exp3"
-    start = time.perf_counter()
+    benchmark.extra_info.update({"states": 1, "baseline": not fast, "target": {"max_seconds": 60.0} if fast else None})
     benchmark.pedantic(run, rounds=1, iterations=1)
-    benchmark.extra_info = {"states": 1, "baseline": not fast, "peak_mib": facts.get("peak_mib"),
-                            "target": {"max_seconds": 60.0} if fast else None,
-                            "wall_s": time.perf_counter() - start}
+    benchmark.extra_info.update({"peak_mib": facts.get("peak_mib"), "wall_in_process_s": facts.get("wall"),
+                                 "target_peak_mib": 2048})

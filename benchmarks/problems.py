@@ -55,7 +55,12 @@ def experiment3(fast: bool = False, learned: bool = False) -> tuple[SafetyFilter
         from hocbf.learning.mlp import MLPResidual
 
         torch.manual_seed(0)
-        filt = filt.with_residuals([MLPResidual.for_hocbf(cbf)])
+        model = MLPResidual.for_hocbf(cbf)
+        last = [m for m in model.modules() if isinstance(m, torch.nn.Linear)][-1]
+        with torch.no_grad():  # small outputs, as a trained remainder's (an untrained one drives chaos)
+            last.weight.mul_(0.01)
+            last.bias.zero_()
+        filt = filt.with_residuals([model])
     return filt, system.with_params(u=0.7)
 
 
@@ -171,3 +176,13 @@ def cbfpy_filter(solver_tol: float = 1e-3):
         return cbf.safety_filter(z, heading(z))
 
     return jax.jit(step), jax.jit(jax.vmap(step))
+
+
+def peer_errors(got: np.ndarray, x: torch.Tensor) -> dict[str, float]:
+    """A peer's ``u: (B,)`` against the exact filter: worst error where the QP is feasible, and where not."""
+    res = unicycle_filter().filter(x, torch.zeros(len(x), dtype=torch.float64))
+    err = np.abs(got - res.u.numpy()[:, 0])
+    feasible = res.status.numpy() == 0
+    return {"max_error_vs_autodiff": float(err[feasible].max(initial=0.0)),
+            "max_error_vs_autodiff_infeasible": float(err[~feasible].max(initial=0.0)),
+            "infeasible_states": int((~feasible).sum())}

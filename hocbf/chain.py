@@ -1,7 +1,7 @@
 """`HOCBF`: the high-order CBF chain of a barrier on a system (paper eq. 7-8)."""
 from __future__ import annotations
 
-import warnings
+import math
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
@@ -12,7 +12,7 @@ from torch import Tensor
 from . import taylor
 from .barrier import Barrier
 from .class_k import ClassK, Linear, as_class_k
-from .errors import ConfigError, NonFiniteError, RelativeDegreeError, ShapeError
+from .errors import ConfigError, HocbfError, NonFiniteError, RelativeDegreeError, ShapeError
 from .jet import Jet, jet_function, lie_gain
 from .system import System
 
@@ -32,22 +32,37 @@ def sample_states(system: System, n: int = 64, seed: int = 0, scale: float = 2.0
 
 
 def check_shapes(system: System, barrier: Barrier, x: Tensor, t: Tensor) -> None:
-    """Call the user's ``f``, ``g``, ``h`` once and name the one whose shape is wrong."""
+    """Call the user's ``f``, ``g``, ``h`` once and name the one that fails, has the wrong shape or is NaN/inf."""
     B, n, m = x.shape[0], system.state_dim, system.control_dim
     for what, fn, want in (("f", system.f, (B, n)), ("g", system.g, (B, n, m)), ("h", barrier.h, (B,))):
         owner = barrier.name if what == "h" else system.name
-        out = fn(x, t)
+        try:
+            out = fn(x, t)
+        except HocbfError:
+            raise
+        except Exception as exc:  # a bad parameter (L = 0), a bad index: name the function and its input
+            raise ConfigError(f"{owner}.{what}(x, t) failed on sample states x of shape {tuple(x.shape)}: "
+                              f"{type(exc).__name__}: {exc} (check {owner}'s parameters and code)") from exc
         if not isinstance(out, Tensor) or tuple(out.shape) != want:
             got = tuple(out.shape) if isinstance(out, Tensor) else type(out).__name__
             raise ShapeError(f"{owner}.{what}(x, t) for x of shape {tuple(x.shape)} returned {got}, "
                              f"expected {want}")
+        finite = torch.isfinite(out.reshape(B, -1)).all(1)
+        if not bool(finite.all()):
+            i = int(torch.nonzero(~finite)[0])
+            raise NonFiniteError(f"{owner}.{what}(x, t) is NaN/inf at sample state {x[i].tolist()} (t = {float(t[i])}); "
+                                 "fix it, or pass samples=(x, t) from the states where it is defined")
 
 
 def detect_relative_degree(system: System, barrier: Barrier, x: Tensor, t: Tensor,
                            tol: float = 1e-8, max_degree: int = 6) -> int:
     """The first ``j`` with ``L_g L_f^(j-1) h ≠ 0`` on the sample states (above ``tol``)."""
     for j in range(1, max_degree + 1):
-        if float(lie_gain(system, barrier, j, x, t).abs().max()) > tol:
+        gain = lie_gain(system, barrier, j, x, t)
+        if not bool(torch.isfinite(gain).all()):
+            raise NonFiniteError(f"L_g L_f^{j - 1} h of {barrier.name} on {system.name} is NaN/inf on sample states: "
+                                 "a derivative of f, g or h is not defined there")
+        if float(gain.abs().max()) > tol:
             return j
     raise RelativeDegreeError(
         f"{barrier.name} has no relative degree <= {max_degree} on {system.name}: "
@@ -71,11 +86,16 @@ class HOCBF:
     def __init__(self, barrier: Barrier, system: System, alphas: AlphaLike | Sequence[AlphaLike] = "linear",
                  c: float | Sequence[float] = 1.0, *, relative_degree: int | None = None, tol: float = 1e-8,
                  samples: tuple[Tensor, Tensor] | None = None) -> None:
+        if not isinstance(system, System) or not isinstance(barrier, Barrier):
+            raise ConfigError(f"HOCBF(barrier, system) takes a hocbf.Barrier and a hocbf.System, got "
+                              f"{type(barrier).__name__} and {type(system).__name__}")
         self.barrier, self.system = barrier, system
         x, t = samples if samples is not None else sample_states(system)
         check_shapes(system, barrier, x, t)
         detected = detect_relative_degree(system, barrier, x, t, tol)
         declared = relative_degree if relative_degree is not None else barrier.relative_degree
+        if declared is not None and (isinstance(declared, bool) or not isinstance(declared, int) or declared < 1):
+            raise RelativeDegreeError(f"{barrier.name} relative degree must be an integer >= 1, got {declared!r}")
         if declared is not None and declared != detected:
             raise RelativeDegreeError(
                 f"{barrier.name} declares relative degree {declared} on {system.name}, but "
@@ -83,10 +103,10 @@ class HOCBF:
                 "fix the declaration or the barrier")
         r = self.relative_degree = detected
         self.alphas = [as_class_k(a) for a in _per_order(alphas, r, "alphas")]
-        self.c = [float(v) for v in _per_order(c, r, "c")]
-        bad = [v for v in self.c if not v > 0]
+        self.c = _numbers(_per_order(c, r, "c"), "HOCBF constants c")
+        bad = [v for v in self.c if not 0 < v < math.inf]
         if bad:
-            raise ConfigError(f"HOCBF constants c_j must be > 0, got c = {self.c}")
+            raise ConfigError(f"HOCBF constants c_j must be > 0 and finite, got c = {self.c}")
         self.K: list[float] | None = None
         self._complex_poles = False
         self._jet = jet_function(system, barrier, r)
@@ -98,17 +118,20 @@ class HOCBF:
         ``c_j`` are the negated roots of ``s^r + k_{r-1}s^{r-1} + … + k_0`` (largest first);
         ``K`` must be Hurwitz; with complex poles the ECBF row is used as is (no real ``ψ_j``).
         """
-        K = [float(k) for k in K]
+        K = _numbers(K, "ECBF gain K")
+        if not K or not all(math.isfinite(k) for k in K):
+            raise ConfigError(f"ECBF gain K must be a non-empty list of finite numbers, got {K}")
         roots = np.roots([1.0, *reversed(K)])
         if not np.all(roots.real < 0):
             raise ConfigError(f"ECBF gain K = {K} is not Hurwitz: s^{len(K)} + ... has roots {roots.tolist()}")
         # repeated real poles come back from np.roots with tiny imaginary parts
         complex_poles = bool(np.any(np.abs(roots.imag) > 1e-6 * np.maximum(1, np.abs(roots))))
         c = sorted((-roots.real).tolist(), reverse=True)
-        self = cls(barrier, system, alphas=Linear(), c=c, **kwargs)
+        self = cls(barrier, system, alphas=Linear(), c=1.0, **kwargs)
         if self.relative_degree != len(K):
             raise ConfigError(f"ECBF gain K has {len(K)} entries but {barrier.name} has relative degree "
                               f"{self.relative_degree} on {system.name}")
+        self.c = c
         self.K = K
         self._complex_poles = complex_poles
         return self
@@ -157,13 +180,16 @@ class HOCBF:
 
     def constraint(self, x: Tensor, t: Tensor, residual: ResidualModel | None = None) -> tuple[Tensor, Tensor]:
         """The row ``a·u >= b``: ``a: (B, m)``, ``b: (B,)`` (a residual corrects the jet)."""
-        return self.constraint_from_jet(*self._corrected(self.jet(x, t), x, t, residual), x=x)
+        jet = self.jet(x, t)
+        return self.constraint_from_jet(*self._corrected(jet, x, t, residual), x=x, nominal=jet)
 
-    def constraint_from_jet(self, jet: Jet, margin: Tensor | None = None, x: Tensor | None = None) -> tuple[Tensor, Tensor]:
-        """``(a, b)`` from a (possibly corrected) jet; ``margin: (B,)`` tightens ``b``."""
+    def constraint_from_jet(self, jet: Jet, margin: Tensor | None = None, x: Tensor | None = None,
+                            nominal: Jet | None = None) -> tuple[Tensor, Tensor]:
+        """``(a, b)`` from a (possibly corrected) jet; ``margin: (B,)`` tightens ``b``; ``nominal``, the jet
+        before the correction, tells a NaN of the residual from one of ``f``, ``g``, ``h``."""
         a, b = self.row_from_jet(jet, margin)
         if not (bool(torch.isfinite(a).all()) and bool(torch.isfinite(b).all())):
-            self._raise_non_finite(jet, x)
+            self._raise_non_finite(jet, x, nominal)
         return a, b
 
     def row_from_jet(self, jet: Jet, margin: Tensor | None = None) -> tuple[Tensor, Tensor]:
@@ -184,12 +210,22 @@ class HOCBF:
         if residual is None:
             return jet, None
         rem = residual(x, t)
+        B, r, m = x.shape[0], self.relative_degree, self.system.control_dim
+        for what, value, want in (("delta", rem.delta, (B, r)), ("sigma", rem.sigma, (B, m)), ("margin", rem.margin, (B,))):
+            if value is not None and tuple(value.shape) != want:
+                raise ShapeError(f"residual {type(residual).__name__} for {self.barrier.name} returned {what} of shape "
+                                 f"{tuple(value.shape)}, expected {want}")
         return jet.corrected(rem.delta, rem.sigma), rem.margin
 
-    def _raise_non_finite(self, jet: Jet, x: Tensor | None) -> None:
-        bad = ~(torch.isfinite(jet.values).all(1) & torch.isfinite(jet.drift) & torch.isfinite(jet.gain).all(1))
+    def _raise_non_finite(self, jet: Jet, x: Tensor | None, nominal: Jet | None = None) -> None:
+        def non_finite(j: Jet) -> Tensor:
+            return ~(torch.isfinite(j.values).all(1) & torch.isfinite(j.drift) & torch.isfinite(j.gain).all(1))
+
+        bad = non_finite(jet)
         where = "the class-K functions or the residual" if not bool(bad.any()) else (
             f"the Lie derivatives of {self.barrier.name} along {self.system.name} (f, g or h)")
+        if nominal is not None and nominal is not jet and bool(bad.any()) and not bool(non_finite(nominal).any()):
+            where = "the residual: its remainder (delta or sigma) is NaN/inf"
         idx = int(torch.nonzero(bad)[0]) if bool(bad.any()) else None
         state = f" at state {x[idx].tolist()}" if (x is not None and idx is not None) else ""
         raise NonFiniteError(f"HOCBF constraint of {self.barrier.name} is NaN/inf{state}: it comes from {where}")
@@ -204,6 +240,13 @@ def _chain_step(psi: taylor.Series, alpha: ClassK, c: float) -> taylor.Series:
     # α∘p = p for the linear α (the ECBF's): the general composition would only add zeros
     comp = psi[:-1] if type(alpha) is Linear else taylor.compose(alpha.derivative, psi[:-1])
     return [d + c * a for d, a in zip(taylor.derivative(psi), comp)]
+
+
+def _numbers(values, name: str) -> list[float]:
+    try:
+        return [float(v) for v in values]
+    except (TypeError, ValueError):
+        raise ConfigError(f"{name} must be numbers, got {values!r}") from None
 
 
 def _per_order(value, r: int, name: str) -> list:

@@ -11,11 +11,15 @@ from .errors import ConfigError, HocbfError
 
 def _run(args: argparse.Namespace) -> int:
     from .study import Study, format_table
+    from .study.executors import make_executor, with_flags
 
     study = Study.from_file(args.study, quick=args.quick)
+    spec = with_flags(study.config.executor, args.executor, workers=args.workers, address=args.address,
+                      cpus_per_task=args.ray_cpus_per_task, gpus_per_task=args.ray_gpus_per_task)
+    executor = make_executor(spec)
     out = Path(args.out) if args.out else study.default_out()
     try:
-        table = study.run(out, resume=args.resume, workers=args.workers, progress=not args.no_progress)
+        table = study.run(out, resume=args.resume, progress=not args.no_progress, executor=executor)
     except KeyboardInterrupt:
         print(f"hocbf run: interrupted; the finished cells are in {out}: add --resume to continue",
               file=sys.stderr)
@@ -79,7 +83,17 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("study", help="the study file, e.g. studies/experiment3.toml")
     run.add_argument("--out", help="output folder (default: runs/<study name>[-quick])")
     run.add_argument("--resume", action="store_true", help="skip the cells already finished in --out")
-    run.add_argument("--workers", type=int, default=1, help="cells run in this many processes (default 1)")
+    run.add_argument("--executor", choices=("local", "ray"),
+                     help="where the cells run: local processes or a Ray cluster (default: the study's [executor] "
+                          "kind, else local)")
+    run.add_argument("--workers", type=int, metavar="N", help="local: cells run in this many processes (default 1)")
+    run.add_argument("--address", metavar="ADDR",
+                     help="ray: the cluster's address, HEAD:6379 or ray://HEAD:10001 (default: RAY_ADDRESS, else "
+                          "the cluster started on this machine)")
+    run.add_argument("--ray-cpus-per-task", type=float, metavar="CPUS",
+                     help="ray: CPUs each cell's task holds (default 1)")
+    run.add_argument("--ray-gpus-per-task", type=float, metavar="GPUS",
+                     help="ray: GPUs each cell's task holds, fractions share one (default 0)")
     run.add_argument("--quick", action="store_true", help="a small smoke version of the study (seconds)")
     run.add_argument("--no-progress", action="store_true", help="no progress bars")
     run.set_defaults(func=_run)

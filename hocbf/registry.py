@@ -6,7 +6,7 @@ from dataclasses import dataclass
 from importlib import metadata
 from typing import Any
 
-from .errors import ConfigError, UnknownPluginError
+from .errors import ConfigError, HocbfError, UnknownPluginError
 
 GROUPS = ("systems", "barriers", "controllers", "solvers", "class_k", "residuals")
 
@@ -85,12 +85,14 @@ def lookup(group: str, name: str) -> Any:
     return known[name].load()
 
 
-def make(group: str, name: str, **kwargs: Any) -> Any:
+def make(group: str, name: str, /, **kwargs: Any) -> Any:
     """Build plugin ``name`` of ``group`` with ``kwargs``; the object remembers its ``plugin_name``."""
     factory = lookup(group, name)
     try:
         obj = factory(**kwargs)
-    except TypeError as exc:
+    except HocbfError:
+        raise
+    except (TypeError, ValueError) as exc:  # a missing, unknown or malformed argument (radius="abc")
         raise ConfigError(f"{group} plugin {name!r}: {exc}") from exc
     try:
         obj.plugin_name = name
@@ -99,21 +101,21 @@ def make(group: str, name: str, **kwargs: Any) -> Any:
     return obj
 
 
-def make_system(name: str, **kwargs: Any) -> Any:
+def make_system(name: str, /, **kwargs: Any) -> Any:
     """``make("systems", name, **kwargs)``: e.g. ``make_system("unicycle", r=0.1, L=0.1, u=1.0)``."""
     return make("systems", name, **kwargs)
 
 
-def make_barrier(name: str, **kwargs: Any) -> Any:
+def make_barrier(name: str, /, **kwargs: Any) -> Any:
     """``make("barriers", name, **kwargs)``: e.g. ``make_barrier("circle", center=(0, 0), radius=1.5)``."""
     return make("barriers", name, **kwargs)
 
 
-def make_controller(name: str, **kwargs: Any) -> Any:
+def make_controller(name: str, /, **kwargs: Any) -> Any:
     """``make("controllers", name, **kwargs)``."""
     return make("controllers", name, **kwargs)
 
 
-def make_solver(name: str, **kwargs: Any) -> Any:
+def make_solver(name: str, /, **kwargs: Any) -> Any:
     """``make("solvers", name, **kwargs)``: a `QPBackend`."""
     return make("solvers", name, **kwargs)

@@ -13,7 +13,7 @@ from .controller import Controller
 from .errors import ConfigError, ShapeError
 from .qp import QPBackend, QPProblem
 from .residual import ResidualModel
-from .system import System
+from .system import System, check_batch
 
 
 @dataclass
@@ -53,6 +53,9 @@ class SafetyFilter:
         if not self.cbfs:
             raise ConfigError("SafetyFilter needs at least one HOCBF")
         for cbf in self.cbfs:
+            if not isinstance(cbf, HOCBF):
+                raise ConfigError(f"SafetyFilter takes HOCBF objects (e.g. HOCBF.exponential(barrier, system, K)), "
+                                  f"got {type(cbf).__name__}")
             if cbf.system.control_dim != system.control_dim:
                 raise ConfigError(f"{cbf} has control_dim {cbf.system.control_dim}, the system {system.control_dim}")
         self.controller = controller
@@ -93,26 +96,28 @@ class SafetyFilter:
 
     def constraints(self, x: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Stacked rows ``A: (B, q, m)``, ``b: (B, q)`` and barrier values ``h: (B, q)``."""
-        if self.fast:
+        if self.fast and isinstance(x, Tensor) and isinstance(t, Tensor):  # it checks shapes, else autodiff
             return self.compiled().constraints(x, t)
         return self._constraints_autodiff(x, t)
 
     def _constraints_autodiff(self, x: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        check_batch(self.system, x, t)
         rows_a, rows_b, values = [], [], []
         for cbf, res in zip(self.cbfs, self.residuals):
             jet = cbf.jet(x, t)
             corrected, margin = cbf._corrected(jet, x, t, res)
-            a, b = cbf.constraint_from_jet(corrected, margin, x)
+            a, b = cbf.constraint_from_jet(corrected, margin, x, nominal=jet)
             rows_a.append(a), rows_b.append(b), values.append(jet.values[:, 0])
         return torch.stack(rows_a, 1), torch.stack(rows_b, 1), torch.stack(values, 1)
 
     def filter(self, x: Tensor, t: Tensor) -> FilterResult:
         """Filter a batch ``x: (B, n)``, ``t: (B,)``."""
-        if self.fast:
+        if self.fast and isinstance(x, Tensor) and isinstance(t, Tensor):  # it checks shapes, else autodiff
             return self.compiled().filter(x, t)
         return self._filter_autodiff(x, t)
 
     def _filter_autodiff(self, x: Tensor, t: Tensor) -> FilterResult:
+        check_batch(self.system, x, t)
         u_nom = self.controller(x, t)
         B, m = x.shape[0], self.system.control_dim
         if tuple(u_nom.shape) != (B, m):

@@ -1,6 +1,8 @@
 """Batched fixed-step RK4 simulation with zero-order-hold control."""
 from __future__ import annotations
 
+import math
+import numbers
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -8,9 +10,9 @@ import torch
 from torch import Tensor
 
 from .barrier import Barrier
-from .errors import NonFiniteError
+from .errors import ConfigError, NonFiniteError
 from .qp import INFEASIBLE
-from .system import System
+from .system import System, check_batch
 
 Policy = Callable[[Tensor, Tensor], Tensor]
 
@@ -65,6 +67,9 @@ def simulate(system: System, policy: Policy, x0: Tensor, dt: float, steps: int, 
     ``barriers`` default to the filter's. With ``stop_on_goal`` a state freezes once
     ``goal(x)`` holds, and the loop ends when every state has.
     """
+    check_batch(system, x0, what="x0")
+    if not 0 < dt < math.inf or isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 0:
+        raise ConfigError(f"simulate needs a time step dt > 0 and an integer steps >= 0, got dt={dt!r}, steps={steps!r}")
     B, n = x0.shape
     dtype = x0.dtype
     filt = policy if hasattr(policy, "filter") and hasattr(policy, "cbfs") else None

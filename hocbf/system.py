@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import copy
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from typing import Any, ClassVar
@@ -9,7 +10,7 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
-from .errors import ConfigError
+from .errors import ConfigError, ShapeError
 
 Bounds = tuple[Sequence[float], Sequence[float]]
 
@@ -51,6 +52,8 @@ class System(ABC):
                 raise ConfigError(
                     f"{type(self).__name__} parameter {name!r} must be a number, got {value!r}"
                 ) from None
+            if not math.isfinite(values[name]):
+                raise ConfigError(f"{type(self).__name__} parameter {name!r} must be a finite number, got {value!r}")
         self._params = values
         if control_bounds != "default":
             self.control_bounds = _check_bounds(type(self).__name__, control_bounds, self.control_dim)
@@ -101,6 +104,18 @@ class System(ABC):
         return f"{type(self).__name__}({args})"
 
 
+def check_batch(system: System, x: Any, t: Any = None, what: str = "x") -> None:
+    """Refuse states that are not a float tensor ``(B, n)``, or times not ``(B,)``, naming the argument."""
+    n = system.state_dim
+    if not isinstance(x, Tensor) or not x.is_floating_point() or x.ndim != 2 or x.shape[1] != n:
+        got = (f"a {x.dtype} tensor of shape {tuple(x.shape)}" if isinstance(x, Tensor) else type(x).__name__)
+        raise ShapeError(f"{what} must be a float tensor of shape (B, {n}) for {system.name} (one state per row), "
+                         f"got {got}")
+    if t is not None and (not isinstance(t, Tensor) or tuple(t.shape) != (x.shape[0],)):
+        got = f"shape {tuple(t.shape)}" if isinstance(t, Tensor) else type(t).__name__
+        raise ShapeError(f"t must be a tensor of shape ({x.shape[0]},), one time per state of {what}, got {got}")
+
+
 def _check_bounds(owner: str, bounds: Bounds | None, m: int) -> Bounds | None:
     if bounds is None:
         return None
@@ -110,6 +125,8 @@ def _check_bounds(owner: str, bounds: Bounds | None, m: int) -> Bounds | None:
         raise ConfigError(f"{owner} control_bounds must be (u_min, u_max) lists, got {bounds!r}") from None
     if len(lo) != m or len(hi) != m:
         raise ConfigError(f"{owner} control_bounds need {m} entries per side, got {bounds!r}")
+    if any(math.isnan(v) for v in (*lo, *hi)):
+        raise ConfigError(f"{owner} control_bounds must be numbers (±inf for no bound), got NaN in {bounds!r}")
     if any(a > b for a, b in zip(lo, hi)):
         raise ConfigError(f"{owner} control_bounds have u_min > u_max: {bounds!r}")
     return (tuple(lo), tuple(hi))

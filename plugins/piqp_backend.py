@@ -48,6 +48,10 @@ class PiqpQP(QPBackend):
         k, A, b = _array(problem.u_nom), _array(problem.A), _array(problem.b)
         (B, q, m), box = A.shape, problem.lb is not None or problem.ub is not None
         lb, ub = _bound(problem.lb, k, -np.inf), _bound(problem.ub, k, np.inf)
+        # rows scaled to entries <= 1 (same feasible set): PIQP's absolute tolerances cannot be met on a
+        # row like a cubic chain's far from the obstacle (|b| ~ 1e7), and it then fails a feasible QP
+        w = 1.0 / np.maximum(1.0, np.maximum(np.abs(A).max(-1, initial=0.0), np.abs(b)))  # (B, q)
+        A, b = A * w[..., None], b * w
         u, slack = np.empty((B, m)), np.zeros((B, q))
         status = np.full(B, OPTIMAL, dtype=np.int64)
         P, G = np.eye(m), _fortran(A)
@@ -61,7 +65,7 @@ class PiqpQP(QPBackend):
             n = bad.size
             P = np.diag(np.r_[np.ones(m), np.full(q, self.slack_weight)])
             c = np.concatenate([-k[bad], np.zeros((n, q))], 1)
-            G = _fortran(np.concatenate([A[bad], np.broadcast_to(np.eye(q), (n, q, q))], 2))
+            G = _fortran(np.concatenate([A[bad], w[bad][:, :, None] * np.eye(q)], 2))  # w (A u + s) >= w b
             x_l = np.concatenate([lb[bad], np.zeros((n, q))], 1)
             x_u = np.concatenate([ub[bad], np.full((n, q), np.inf)], 1)
             for j, i in enumerate(bad):

@@ -61,8 +61,8 @@ def _starts(n: int, gen: torch.Generator) -> torch.Tensor:
 def test_experiment3_learned_with_margin_is_strictly_safe():
     """The paper's configuration; 50 seeded starts: strict h >= 0 on >= 96% with the margin.
 
-    Measured (seeds 0-3): 100% with the margin (ε ≈ 0.01), 34% without it (100% at tolerance 0.01),
-    nominal filter 10%.
+    Measured over training seeds 0-5: 100% with the margin (ε = 0.009-0.022), 34% without it
+    (100% at tolerance 0.01); the nominal filter 10%, the top order only without margin 12%.
     """
     nominal, real, bar, cbf, filt = _scene()
     goal = BoxGoal((2.5, 2.5), 0.25)

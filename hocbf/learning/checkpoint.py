@@ -26,6 +26,8 @@ from .mlp import MLPResidual
 
 FORMAT = "hocbf.residuals"
 VERSION = 1
+#: what every residual's config holds (`MLPResidual.config`)
+CONFIG_KEYS = ("relative_degree", "control_dim", "in_dim", "orders", "hidden", "activation", "dtype")
 
 
 def save_residuals(path: str | os.PathLike, residuals: Sequence[MLPResidual],
@@ -66,15 +68,25 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[list[dict[str, Any]], dict
     except Exception as exc:  # truncated zip, foreign pickle, unsafe globals: all unreadable for us
         raise CheckpointError(f"{path} is not a readable hocbf checkpoint (truncated, or not written by "
                               f"hocbf.learning.save_residuals): {type(exc).__name__}: {str(exc)[:200]}") from exc
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+    if not isinstance(payload, dict) or not isinstance(payload.get("format"), str) or payload["format"] != FORMAT:
         raise CheckpointError(f"{path} is not a hocbf residual checkpoint (no format {FORMAT!r} marker)")
-    if payload.get("version") != VERSION:
-        raise CheckpointError(f"{path} has checkpoint version {payload.get('version')!r}; this hocbf reads {VERSION}")
+    version = payload.get("version")
+    if isinstance(version, bool) or not isinstance(version, int) or version != VERSION:
+        raise CheckpointError(f"{path} has checkpoint version {version!r}; this hocbf reads {VERSION}")
+    if not isinstance(payload.get("entries"), list) or not all(isinstance(e, dict) for e in payload["entries"]):
+        raise CheckpointError(f"{path} is a damaged hocbf checkpoint: its entries are not a list of residuals")
     try:
         entries = [{"config": json.loads(e["config"]), "state_dict": e["state_dict"]} for e in payload["entries"]]
         extra = json.loads(payload.get("extra", "{}"))
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{path} is a damaged hocbf checkpoint: {exc}") from exc
+    for i, entry in enumerate(entries):
+        cfg = entry["config"]
+        missing = [k for k in CONFIG_KEYS if k not in cfg] if isinstance(cfg, dict) else list(CONFIG_KEYS)
+        if missing or not all(cfg.get(k) is None or isinstance(cfg[k], dict) for k in ("meta", "features")):
+            problem = f"missing {missing}" if missing else "meta or features not a table"
+            raise CheckpointError(f"{path} is a damaged hocbf checkpoint: residual {i} has a malformed config "
+                                  f"({problem})")
     return entries, extra
 
 
@@ -111,21 +123,27 @@ def load_residuals(path: str | os.PathLike, cbfs: HOCBF | Sequence[HOCBF] | None
     out = []
     for i, entry in enumerate(entries):
         cfg = entry["config"]
-        meta = cfg.get("meta", {})
+        meta = cfg.get("meta") or {}
         barrier = barriers[i] if barriers is not None else None
         _check_target(path, i, meta, system, barrier)
         if cbfs is not None and cfg["relative_degree"] != cbfs[i].relative_degree:
             raise CheckpointError(f"{path} residual {i} has relative degree {cfg['relative_degree']}, the HOCBF "
                                   f"{cbfs[i].relative_degree}")
         feats = features[i] if features is not None else None
-        if feats is None and cfg.get("features") is not None:
-            feats = StateFeatures.from_spec(cfg["features"], barrier)
         try:
+            if feats is None and cfg.get("features") is not None:
+                feats = StateFeatures.from_spec(cfg["features"], barrier)
             model = MLPResidual(cfg["relative_degree"], cfg["control_dim"], cfg["in_dim"], features=feats,
                                 orders=cfg["orders"], hidden=cfg["hidden"], activation=cfg["activation"],
                                 dtype=cfg["dtype"], meta=meta)
             model.load_state_dict(entry["state_dict"])
-        except (KeyError, RuntimeError, TypeError, ValueError) as exc:
+            n = system.state_dim if system is not None else meta.get("state_dim")
+            if isinstance(n, int):  # one forward pass: a config at odds with its weights fails here, not later
+                with torch.no_grad():
+                    model(torch.zeros(1, n, dtype=torch.float64), torch.zeros(1, dtype=torch.float64))
+        except CheckpointError:
+            raise
+        except (IndexError, KeyError, RuntimeError, TypeError, ValueError) as exc:
             raise CheckpointError(f"{path} residual {i} does not match its own config: {exc}") from exc
         model.use_margin = bool(cfg.get("use_margin", True))
         out.append(model)

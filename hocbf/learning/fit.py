@@ -66,6 +66,8 @@ def read_log(log: str | os.PathLike | pd.DataFrame, system: System, *, time: str
 
     if isinstance(log, pd.DataFrame):
         df, where = log, "the log"
+    elif not isinstance(log, (str, os.PathLike)):
+        raise LogError(f"a log is the path of a CSV/parquet file or a pandas DataFrame, got {type(log).__name__}")
     else:
         path = Path(log)
         where = str(path)
@@ -81,9 +83,17 @@ def read_log(log: str | os.PathLike | pd.DataFrame, system: System, *, time: str
     if missing:
         raise LogError(f"{where}: lacks column(s) {missing}; it has {list(df.columns)} (name them with "
                        f"time=, state=, control=; the defaults are {needed})")
+    repeated = sorted({c for c in [*needed, run] if list(df.columns).count(c) > 1})
+    if repeated:
+        raise LogError(f"{where}: column(s) {repeated} appear more than once; keep one of each")
+    if len(df) == 0:
+        raise LogError(f"{where}: has no rows")
     values = {}
     for c in needed:
-        col = pd.to_numeric(df[c], errors="coerce").to_numpy(dtype=np.float64)
+        try:
+            col = pd.to_numeric(df[c], errors="coerce").to_numpy(dtype=np.float64)
+        except (TypeError, ValueError):  # cells that are not even text (nested objects)
+            col = np.array([np.nan if not isinstance(v, (int, float)) else v for v in df[c]], dtype=np.float64)
         bad = ~np.isfinite(col)
         if bad.any():
             i = int(np.nonzero(bad)[0][0])
@@ -94,9 +104,16 @@ def read_log(log: str | os.PathLike | pd.DataFrame, system: System, *, time: str
         values[c] = col
     if run is not None and run in df.columns:
         labels = df[run].to_numpy()
+        unlabeled = pd.isna(df[run]).to_numpy()
+        if unlabeled.any():
+            raise LogError(f"{where}: row {int(np.nonzero(unlabeled)[0][0])} column {run!r} has no run label")
         starts = np.r_[True, labels[1:] != labels[:-1]]
         run_ids = np.cumsum(starts) - 1
-        if len(np.unique(labels)) != int(run_ids.max()) + 1:
+        try:
+            count = len(pd.unique(df[run]))
+        except TypeError:  # unhashable labels
+            raise LogError(f"{where}: column {run!r}: run labels must be numbers or strings") from None
+        if count != int(run_ids.max()) + 1:
             first = int(np.nonzero(starts)[0][np.argmax(pd.Series(labels[starts]).duplicated().to_numpy())])
             raise LogError(f"{where}: row {first} column {run!r}: run {labels[first]!r} appears again after another "
                            "run; keep each run's rows together")

@@ -15,6 +15,7 @@ The layout (see ``docs/studies.md``)::
     [evaluation]   starts, seed, tolerance, methods
     [sweep]        cells = [...] | grid = {param = [...]}, scenarios = [...]
     [plot]         xlim, ylim, times, h_starts
+    [executor]     kind = "local" | "ray", workers, address, cpus_per_task, gpus_per_task (not in the fingerprint)
     [quick]        max_cells and partial [train], [evaluation], [integration] for --quick
 """
 from __future__ import annotations
@@ -44,6 +45,11 @@ DEFAULT_QUICK: dict[str, Any] = {
 
 #: [train] keys the study sets itself: per method (orders, margin)
 METHOD_TRAIN_KEYS = ("orders", "margin")
+
+#: where the cells run (`hocbf.study.executors`)
+EXECUTORS = ("local", "ray")
+#: top-level tables that say how to run the study, not what it computes: left out of the fingerprint
+RUN_TABLES = ("executor",)
 
 
 @dataclass(frozen=True)
@@ -163,6 +169,35 @@ class PlotSpec:
 
 
 @dataclass(frozen=True)
+class ExecutorSpec:
+    """Where the cells run: ``kind = "local"`` (``workers`` processes on this machine) or ``"ray"`` (one task per
+    cell on the Ray cluster at ``address``, each holding ``cpus_per_task`` CPUs and ``gpus_per_task`` GPUs)."""
+
+    kind: str = "local"
+    workers: int = 1
+    address: str | None = None
+    cpus_per_task: float = 1.0
+    gpus_per_task: float = 0.0
+
+    def __post_init__(self) -> None:
+        number = lambda v: isinstance(v, (int, float)) and not isinstance(v, bool)  # noqa: E731
+        checks = [
+            ("kind", self.kind in EXECUTORS, f"one of {EXECUTORS} (--executor)"),
+            ("workers", isinstance(self.workers, int) and not isinstance(self.workers, bool) and self.workers >= 1,
+             "an integer >= 1 (--workers)"),
+            ("address", self.address is None or (isinstance(self.address, str) and self.address.strip() != ""),
+             'a Ray address such as "HEAD:6379" or "ray://HEAD:10001" (--address)'),
+            ("cpus_per_task", number(self.cpus_per_task) and self.cpus_per_task > 0,
+             "a number > 0 (--ray-cpus-per-task)"),
+            ("gpus_per_task", number(self.gpus_per_task) and self.gpus_per_task >= 0,
+             "a number >= 0 (--ray-gpus-per-task)"),
+        ]
+        for name, ok, want in checks:
+            if not ok:
+                raise ConfigError(f"executor.{name}: must be {want}, got {getattr(self, name)!r}")
+
+
+@dataclass(frozen=True)
 class StudyConfig:
     """A validated study file; ``raw`` is the TOML (with ``--quick`` applied) it came from."""
 
@@ -185,6 +220,7 @@ class StudyConfig:
     cells: tuple[Cell, ...]
     axes: tuple[str, ...]
     plot: PlotSpec
+    executor: ExecutorSpec = field(default_factory=ExecutorSpec)
 
     def barriers_of(self, cell: Cell) -> tuple[BarrierSpec, ...]:
         """The barriers of ``cell`` (its scenario's, else the study's)."""
@@ -195,8 +231,9 @@ class StudyConfig:
 
     @property
     def fingerprint(self) -> str:
-        """A hash of everything that decides the results (for ``--resume``)."""
-        text = json.dumps({"raw": self.raw, "quick": self.quick}, sort_keys=True, default=str)
+        """A hash of everything that decides the results (for ``--resume``; not where the cells run)."""
+        raw = {k: v for k, v in self.raw.items() if k not in RUN_TABLES}
+        text = json.dumps({"raw": raw, "quick": self.quick}, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
@@ -204,9 +241,13 @@ def load_study(path: str | Path, quick: bool = False) -> StudyConfig:
     """Read and validate the study file at ``path`` (``quick``: apply its ``[quick]`` overrides)."""
     path = Path(path)
     try:
-        raw = tomllib.loads(path.read_text())
+        raw = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ConfigError(f"study file {path} does not exist") from None
+    except OSError as exc:  # a folder, no permission, ...
+        raise ConfigError(f"study file {path} cannot be read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not valid TOML: not UTF-8 text ({exc})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML: {exc}") from None
     return parse_study(raw, str(path), quick)
@@ -281,6 +322,7 @@ def _parse(raw: dict[str, Any], source: str, quick: bool) -> StudyConfig:
     evaluation = _evaluation(top.table("evaluation", required=True))
     scenarios, cells, axes = _sweep(top.table("sweep"), system, source)
     plot = _plot(top.table("plot"))
+    executor = _executor(top.table("executor"))
     if not quick:
         quick_table = top.table("quick")
         if quick_table is not None:  # check its keys now, not only under --quick
@@ -293,7 +335,7 @@ def _parse(raw: dict[str, Any], source: str, quick: bool) -> StudyConfig:
     return StudyConfig(name=name, description=description, seed=seed, source=source, raw=raw, quick=quick,
                        system=system, barriers=barriers, controller=controller, goal=goal, sampler=sampler,
                        integration=integration, solver=solver, train=train, evaluation=evaluation,
-                       scenarios=scenarios, cells=cells, axes=axes, plot=plot)
+                       scenarios=scenarios, cells=cells, axes=axes, plot=plot, executor=executor)
 
 
 def _plugin(t: Table) -> PluginSpec:
@@ -354,6 +396,10 @@ def _sampler(t: Table) -> SamplerSpec:
         high = t.take("high", "numbers", check=length(len(low)))
         if any(a > b for a, b in zip(low, high)):
             raise t.error("low", f"must be <= high {list(high)} entrywise")
+        flat = [i for i, (a, b) in enumerate(zip(low, high)) if a == b]
+        if flat:
+            raise t.error("high", f"the start box has zero width in entry {flat[0]} (low = high = {high[flat[0]]}); "
+                                  'widen it, or give the starts with kind = "fixed" or "list"')
         position = t.take("position", "ints", tuple(range(len(low))), length(len(low)))
         heading = t.take("heading", ("number", "str"), None,
                          lambda v: None if not isinstance(v, str) or v == "goal" else 'must be "goal" or a number')
@@ -385,7 +431,9 @@ def _solver(t: Table | None) -> SolverSpec:
     spec = SolverSpec(t.take("name", "str", "closed-form"),
                       t.take("policy", "str", "slack",
                              lambda v: None if v in ("slack", "raise") else 'must be "slack" or "raise"'),
-                      t.take("params", "table", {}), t.take("fast", "bool", False))
+                      t.take("params", "table", {},
+                             lambda v: 'takes no "policy": set [solver] policy itself' if "policy" in v else None),
+                      t.take("fast", "bool", False))
     t.finish()
     return spec
 
@@ -495,6 +543,19 @@ def _system_params(system: SystemSpec, source: str) -> list[str]:
     if defaults is None:
         return sorted(system.params)
     return list(defaults)
+
+
+def _executor(t: Table | None) -> ExecutorSpec:
+    if t is None:
+        return ExecutorSpec()
+    values = {"kind": t.take("kind", "str", "local"), "workers": t.take("workers", "int", 1),
+              "address": t.take("address", "str", None), "cpus_per_task": t.take("cpus_per_task", "number", 1.0),
+              "gpus_per_task": t.take("gpus_per_task", "number", 0.0)}
+    t.finish()
+    try:
+        return ExecutorSpec(**values)
+    except ConfigError as exc:
+        raise ConfigError(f"{t.source}: {exc}") from None
 
 
 def _plot(t: Table | None) -> PlotSpec:

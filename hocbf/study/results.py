@@ -45,6 +45,18 @@ def atomic_write(path: Path, write: Callable[[Any], None], binary: bool = True) 
         raise
 
 
+def prepare_folder(out: Path) -> None:
+    """Create ``out`` if need be and check that files can be written there (before any cell runs)."""
+    try:
+        Path(out).mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(prefix=".write-test.", dir=out)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ConfigError(f"output folder {out} is not a writable folder ({exc.strerror or exc}); "
+                          "pick another --out") from None
+
+
 def write_results(table: pd.DataFrame, out: Path) -> None:
     """``OUT/results.csv`` and ``OUT/results.parquet``, each replaced atomically."""
     atomic_write(out / CSV, lambda fh: table.to_csv(fh, index=False), binary=False)
@@ -56,7 +68,11 @@ def read_results(out: Path) -> pd.DataFrame | None:
     path = Path(out) / PARQUET
     if not path.exists():
         return None
-    return pd.read_parquet(path)
+    try:
+        return pd.read_parquet(path)
+    except Exception as exc:  # written atomically by us: damaged from outside
+        raise ConfigError(f"{path} is not a readable results table ({type(exc).__name__}: {exc}); delete it to "
+                          "run every cell again, or pick another --out") from exc
 
 
 def write_manifest(out: Path, config: StudyConfig) -> None:

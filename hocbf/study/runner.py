@@ -3,11 +3,10 @@ and record one row per (cell, method); results are rewritten after each cell, ``
 from __future__ import annotations
 
 import contextlib
-import multiprocessing
+import dataclasses
 import shutil
 import time
 from collections.abc import Callable, Iterator
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -21,6 +20,7 @@ from ..errors import ConfigError
 from ..simulate import Trajectory, simulate
 from . import results
 from .config import Cell, StudyConfig, load_study
+from .executors import Executor, make_executor
 from .methods import METHODS, Training
 from .scene import Scene, build_scene
 from .training import Trained, train, train_config
@@ -133,10 +133,6 @@ def run_cell(config: StudyConfig, cell: Cell, progress: bool = False) -> CellOut
     return CellOutcome(cell, rows, arrays)
 
 
-def _worker_init() -> None:
-    torch.set_num_threads(1)
-
-
 class Study:
     """A study file made runnable: ``Study.from_file(path).run(out)`` → the results `DataFrame`."""
 
@@ -173,48 +169,36 @@ class Study:
         """``runs/<study name>`` (``-quick`` appended for a quick run)."""
         return Path("runs") / (self.config.name + ("-quick" if self.config.quick else ""))
 
-    def run(self, out: str | Path | None = None, resume: bool = False, workers: int = 1,
-            progress: bool = True) -> pd.DataFrame:
-        """Run every cell not finished yet; rewrite ``OUT/results.*`` after each; return the whole table."""
-        if workers < 1:
-            raise ConfigError(f"workers must be >= 1, got {workers}")
+    def run(self, out: str | Path | None = None, resume: bool = False, workers: int | None = None,
+            progress: bool = True, executor: Executor | None = None) -> pd.DataFrame:
+        """Run every cell not finished yet on ``executor`` (default: the study's ``[executor]``, with ``workers``
+        local processes if given); rewrite ``OUT/results.*`` after each; return the whole table."""
+        if executor is None:
+            spec = self.config.executor
+            executor = make_executor(spec if workers is None else dataclasses.replace(spec, kind="local",
+                                                                                      workers=workers))
+        elif workers is not None:
+            raise ConfigError(f"give workers or executor, not both (workers={workers}, executor={executor!r})")
         out = Path(out) if out is not None else self.default_out()
         done = self._prepare(out, resume)
         todo = [c for c in self.cells if c.name not in done]
         bar = tqdm(total=len(self.cells), initial=len(self.cells) - len(todo), desc=self.config.name,
                    disable=not progress, unit="cell", position=0)
+        outcomes = executor.run(run_cell, self.config, todo, progress)
         try:
-            for outcome in self._outcomes(todo, workers, progress):
+            for outcome in outcomes:
                 results.save_trajectories(out, outcome.cell.index, outcome.trajectories)
                 done[outcome.cell.name] = outcome.rows
                 results.write_results(self._table(done), out)
                 bar.update()
         finally:
+            outcomes.close()  # a failure here stops the cells still running there
             bar.close()
         return self._table(done)
 
-    def _outcomes(self, todo: list[Cell], workers: int, progress: bool) -> Iterator[CellOutcome]:
-        if workers == 1 or len(todo) <= 1:
-            for cell in todo:
-                yield run_cell(self.config, cell, progress)
-            return
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(workers, len(todo)), mp_context=ctx,
-                                 initializer=_worker_init) as pool:
-            pending = {pool.submit(run_cell, self.config, cell) for cell in todo}
-            try:
-                while pending:
-                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for future in sorted(finished, key=lambda f: f.result().cell.index):
-                        yield future.result()
-            except BaseException:
-                for future in pending:
-                    future.cancel()
-                raise
-
     def _prepare(self, out: Path, resume: bool) -> dict[str, list[dict[str, Any]]]:
         """Check or reset ``out``; the rows of cells already finished there (``resume``)."""
-        out.mkdir(parents=True, exist_ok=True)
+        results.prepare_folder(out)
         done: dict[str, list[dict[str, Any]]] = {}
         manifest = results.read_manifest(out)
         if resume and manifest is not None:

@@ -92,6 +92,8 @@ def _controller(config: StudyConfig, system: System) -> Controller:
         takes_system = "system" in inspect.signature(factory).parameters
     except (TypeError, ValueError):
         takes_system = True
+    if takes_system and "system" in spec.params:
+        raise ConfigError("params.system: the controller gets the study's nominal system; remove it")
     params = {"system": system, **spec.params} if takes_system else dict(spec.params)
     return make_controller(spec.name, **params)
 

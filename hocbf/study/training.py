@@ -13,6 +13,10 @@ from .methods import Training
 from .scene import Scene
 
 
+#: Lightning strategies whose ranks start as new processes of this one (the others re-run the command line)
+SPAWNING = ("spawn", "fork", "notebook")
+
+
 @dataclass
 class Trained:
     """The residuals of one training (one per barrier), its wall ``seconds``, held-out ``rmse`` and ``margin``
@@ -41,9 +45,24 @@ def train_config(scene: Scene, training: Training) -> Any:
     settings.update(config.train)
     settings.update(orders=training.orders, margin=training.margin)
     try:
-        return TrainConfig(**settings)
+        train_cfg = TrainConfig(**settings)
     except ConfigError as exc:
         raise ConfigError(f"{config.source}: [train]: {exc}") from exc
+    _check_launch(train_cfg, config.source)
+    return train_cfg
+
+
+def _check_launch(cfg: Any, source: str) -> None:
+    """Refuse several devices under a Lightning strategy that starts its ranks by re-running the command."""
+    strategy, devices = str(getattr(cfg, "strategy", "auto")), getattr(cfg, "devices", 1)
+    one = devices in (1, "1") or (isinstance(devices, str) and "," in devices
+                                  and len([d for d in devices.split(",") if d.strip()]) == 1)
+    if one or any(word in strategy for word in SPAWNING):
+        return
+    raise ConfigError(f"{source}: [train]: devices = {devices!r} with strategy = {strategy!r}: Lightning would start "
+                      "each further rank by re-running this command (`hocbf run`: the whole study once per device); "
+                      'set strategy = "ddp_spawn" for several devices per training, or devices = 1 and run cells side '
+                      "by side (--workers, or --executor ray with --ray-gpus-per-task)")
 
 
 def train(scene: Scene, training: Training) -> Trained:

@@ -1,0 +1,178 @@
+"""Where a study's cells run: `LocalExecutor` (processes on this machine) or `RayExecutor` (a Ray cluster).
+
+An executor takes the cells still to do and yields each cell's outcome as it finishes; the runner writes
+the results after each one, so where a cell ran never shows in ``OUT`` and ``--resume`` works across
+executors. `make_executor` builds one from an `ExecutorSpec` (the ``[executor]`` table, `with_flags` over it).
+"""
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing
+import socket
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Generator, Sequence
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from typing import Any, TypeVar
+
+import torch
+
+from ..errors import ConfigError
+from .config import Cell, ExecutorSpec, StudyConfig
+
+R = TypeVar("R")
+#: what an executor runs per cell: ``task(config, cell, progress) → outcome`` (`hocbf.study.runner.run_cell`)
+CellTask = Callable[[StudyConfig, Cell, bool], R]
+
+RAY_MISSING = "--executor ray needs Ray, which is not installed: pip install hocbf[ray]"
+
+
+class Executor(ABC):
+    """Runs cells somewhere and yields their outcomes as they finish."""
+
+    @abstractmethod
+    def run(self, task: CellTask[R], config: StudyConfig, cells: Sequence[Cell],
+            progress: bool = False) -> Generator[R, None, None]:
+        """``task(config, cell, ·)`` for every cell of ``cells``; yield each result as it is done (any order)."""
+
+
+class LocalExecutor(Executor):
+    """``workers`` spawned processes on this machine (in this process when 1), one cell at a time each."""
+
+    def __init__(self, workers: int = 1) -> None:
+        ExecutorSpec("local", workers=workers)  # validates
+        self.workers = workers
+
+    def __repr__(self) -> str:
+        return f"LocalExecutor(workers={self.workers})"
+
+    def run(self, task: CellTask[R], config: StudyConfig, cells: Sequence[Cell],
+            progress: bool = False) -> Generator[R, None, None]:
+        """In order in this process (``workers == 1``), else in a spawn pool, finished ones by cell index."""
+        if self.workers == 1 or len(cells) <= 1:
+            for cell in cells:
+                yield task(config, cell, progress)
+            return
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=min(self.workers, len(cells)), mp_context=ctx,
+                                 initializer=_one_thread) as pool:
+            index = {pool.submit(task, config, cell, False): cell.index for cell in cells}
+            pending = set(index)
+            try:
+                while pending:
+                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
+                    for future in sorted(finished, key=index.__getitem__):
+                        yield future.result()
+            except BaseException:
+                for future in pending:
+                    future.cancel()
+                raise
+
+
+class RayExecutor(Executor):
+    """One Ray task per cell on the cluster at ``address`` (``HOST:PORT``, ``ray://HOST:10001``; ``None`` or
+    ``"auto"``: ``RAY_ADDRESS`` or the cluster started on this machine; ``"local"``: a new Ray here, for this run),
+    each task holding ``cpus_per_task`` CPUs and ``gpus_per_task`` GPUs (fractions share one). A connection this
+    process already holds (`ray.init` called before) is used as it is, and left open."""
+
+    def __init__(self, address: str | None = None, cpus_per_task: float = 1.0, gpus_per_task: float = 0.0) -> None:
+        try:
+            import ray  # noqa: F401  (the optional extra)
+        except ImportError:
+            raise ConfigError(RAY_MISSING) from None
+        ExecutorSpec("ray", address=address, cpus_per_task=cpus_per_task, gpus_per_task=gpus_per_task)  # validates
+        self.address, self.cpus_per_task, self.gpus_per_task = address, float(cpus_per_task), float(gpus_per_task)
+
+    def __repr__(self) -> str:
+        return (f"RayExecutor(address={self.address!r}, cpus_per_task={self.cpus_per_task:g}, "
+                f"gpus_per_task={self.gpus_per_task:g})")
+
+    def run(self, task: CellTask[R], config: StudyConfig, cells: Sequence[Cell],
+            progress: bool = False) -> Generator[R, None, None]:
+        """Submit every cell at once; yield results as `ray.wait` returns them; cancel the rest on any error."""
+        import ray
+
+        if not cells:
+            return
+        owned = self._connect(ray)
+        try:
+            remote, config_ref = ray.remote(_ray_cell), ray.put(config)
+            pending = [remote.options(num_cpus=self.cpus_per_task, num_gpus=self.gpus_per_task,
+                                      name=f"hocbf {config.name} {cell.name}").remote(task, config_ref, cell)
+                       for cell in cells]
+            try:
+                while pending:
+                    ready, pending = ray.wait(pending, num_returns=1)
+                    yield ray.get(ready[0])
+            except BaseException:
+                for ref in pending:
+                    ray.cancel(ref, force=True)
+                raise
+        finally:
+            if owned:
+                ray.shutdown()
+
+    def _connect(self, ray: Any) -> bool:
+        """Connect this process to the cluster unless it is already; whether it connected now."""
+        if ray.is_initialized():
+            return False
+        _check_reachable(self.address)
+        try:
+            ray.init(address=self.address or "auto", include_dashboard=False, logging_level="WARNING",
+                     configure_logging=True)
+        except ConnectionError as exc:
+            where = f"at {self.address}" if self.address else "on this machine (nor RAY_ADDRESS)"
+            raise ConfigError(f"--executor ray: no Ray cluster {where}: start one with `ray start --head` and pass "
+                              f"--address HEAD:6379 ({exc})") from None
+        return True
+
+
+def _check_reachable(address: str | None, timeout: float = 5.0) -> None:
+    """Refuse a ``HOST:PORT`` address that takes no TCP connection (`ray.init` would wait on it for minutes)."""
+    if address is None or address in ("auto", "local") or "://" in address:
+        return
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise ConfigError(f"--address {address!r}: expected HOST:PORT (the head's GCS port, 6379 by default), "
+                          "ray://HOST:10001, auto or local")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as exc:
+        raise ConfigError(f"--address {address}: no Ray head answers there ({exc}); start one with "
+                          f"`ray start --head --port={port}` or fix the address") from None
+
+
+def _ray_cell(task: CellTask[R], config: StudyConfig, cell: Cell) -> R:
+    """A cell inside a Ray worker: one torch thread (as in a local worker), no progress bar."""
+    _one_thread()
+    return task(config, cell, False)
+
+
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def make_executor(spec: ExecutorSpec) -> Executor:
+    """The executor ``spec`` describes (``spec.kind``: ``"local"`` or ``"ray"``)."""
+    if spec.kind == "ray":
+        return RayExecutor(spec.address, spec.cpus_per_task, spec.gpus_per_task)
+    return LocalExecutor(spec.workers)
+
+
+#: the command-line flag of each `ExecutorSpec` field, and the executor kind it belongs to
+FLAGS = {"workers": ("--workers", "local"), "address": ("--address", "ray"),
+         "cpus_per_task": ("--ray-cpus-per-task", "ray"), "gpus_per_task": ("--ray-gpus-per-task", "ray")}
+
+
+def with_flags(spec: ExecutorSpec, kind: str | None = None, **flags: Any) -> ExecutorSpec:
+    """``spec`` (the study's ``[executor]``) with the command line's ``--executor kind`` and flags (``None``: not
+    given) over it; a flag of the other kind is an error naming it."""
+    kind = kind or spec.kind
+    given = {k: v for k, v in flags.items() if v is not None}
+    for key in given:
+        if key not in FLAGS:
+            raise ConfigError(f"unknown executor setting {key!r}; the settings are {', '.join(FLAGS)}")
+        flag, belongs = FLAGS[key]
+        if belongs != kind:
+            raise ConfigError(f"{flag} is for --executor {belongs}, but this run uses --executor {kind}: drop "
+                              f"{flag} or add --executor {belongs}")
+    return dataclasses.replace(spec, kind=kind, **given)
