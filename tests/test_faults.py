@@ -85,12 +85,13 @@ def output(out: Path, *flags: str) -> str:
     return (out.parent / f"{out.name}{''.join(flags)}.log").read_text()
 
 
-def finished_cells(out: Path) -> list[str]:
-    """The cells in ``OUT/results.csv`` right now (it is replaced atomically, so it always parses)."""
-    try:
-        return list(pd.read_csv(out / "results.csv")["cell"].unique())
-    except (FileNotFoundError, pd.errors.EmptyDataError):
+def finished_cells(out: Path, name: str = "results.parquet") -> list[str]:
+    """The cells in ``OUT/results.parquet`` (what ``--resume`` goes by) or ``.csv`` right now; each is replaced
+    atomically, so it always parses."""
+    path = out / name
+    if not path.exists():
         return []
+    return list((pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path))["cell"].unique())
 
 
 def test_sigkill_mid_run_then_resume_keeps_every_finished_cell(tmp_path):
@@ -113,7 +114,8 @@ def test_sigkill_mid_run_then_resume_keeps_every_finished_cell(tmp_path):
     kept = list(before["cell"].unique())
     assert 1 <= len(kept) < len(CELLS), "the kill did not land mid-run"
     assert kept == CELLS[: len(kept)] and len(before) == 4 * len(kept)  # ... and hold whole cells only
-    assert finished_cells(out)[: len(kept)] == kept
+    csv = finished_cells(out, "results.csv")  # written just before the Parquet: one cell ahead at most
+    assert csv[: len(kept)] == kept and len(csv) - len(kept) in (0, 1)
 
     resumed = hocbf_run(study, out, "--resume")
     assert resumed.wait(timeout=300) == 0, output(out, "--resume")
