@@ -6,10 +6,11 @@ from typing import Any
 import daqp
 import numpy as np
 import torch
-from torch import Tensor
 
 from hocbf.errors import ConfigError
 from hocbf.qp import INFEASIBLE, OPTIMAL, Policy, QPBackend, QPProblem, QPResult
+
+from ._numpy_qp import as_array, bound_array
 
 #: DAQP lets an inactive constraint be violated by up to ``primal_tol`` (1e-6 by default)
 DEFAULT_SETTINGS: dict[str, Any] = {"primal_tol": 1e-9}
@@ -42,9 +43,9 @@ class DaqpQP(QPBackend):
 
     def solve(self, problem: QPProblem) -> QPResult:
         """``u: (B, m)``, ``status: (B,)``, ``slack: (B, q)``."""
-        k, A, b = _array(problem.u_nom), _array(problem.A), _array(problem.b)
+        k, A, b = as_array(problem.u_nom), as_array(problem.A), as_array(problem.b)
         (B, q, m), box = A.shape, problem.lb is not None or problem.ub is not None
-        lb, ub = _bound(problem.lb, k, -np.inf), _bound(problem.ub, k, np.inf)
+        lb, ub = bound_array(problem.lb, k, -np.inf), bound_array(problem.ub, k, np.inf)
         free = np.full((B, q), np.inf)
         # DAQP's bounds: first the simple bounds (on the first variables), then the rows
         lower = np.concatenate([lb, b], 1) if box else b
@@ -96,15 +97,3 @@ class DaqpQP(QPBackend):
             return np.full(f.shape, np.nan), False
         x, _, exitflag, _ = model.solve()
         return x, exitflag > 0
-
-
-def _array(t: Tensor) -> np.ndarray:
-    """``t`` as a C-ordered float64 numpy array on the CPU."""
-    return np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())
-
-
-def _bound(bound: Tensor | None, like: np.ndarray, fill: float) -> np.ndarray:
-    """The bound shaped like ``like: (B, m)``; ``fill`` (±inf) where none is given."""
-    if bound is None:
-        return np.full(like.shape, fill)
-    return np.broadcast_to(_array(bound), like.shape)

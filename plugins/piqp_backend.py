@@ -6,10 +6,11 @@ from typing import Any
 import numpy as np
 import piqp
 import torch
-from torch import Tensor
 
 from hocbf.errors import ConfigError
 from hocbf.qp import INFEASIBLE, OPTIMAL, Policy, QPBackend, QPProblem, QPResult
+
+from ._numpy_qp import as_array, bound_array
 
 #: tighter than PIQP's own defaults, which stop about 1e-6 off in ``u`` on near-degenerate
 #: QPs (a constraint almost parallel to a box face)
@@ -45,9 +46,9 @@ class PiqpQP(QPBackend):
 
     def solve(self, problem: QPProblem) -> QPResult:
         """``u: (B, m)``, ``status: (B,)``, ``slack: (B, q)``."""
-        k, A, b = _array(problem.u_nom), _array(problem.A), _array(problem.b)
+        k, A, b = as_array(problem.u_nom), as_array(problem.A), as_array(problem.b)
         (B, q, m), box = A.shape, problem.lb is not None or problem.ub is not None
-        lb, ub = _bound(problem.lb, k, -np.inf), _bound(problem.ub, k, np.inf)
+        lb, ub = bound_array(problem.lb, k, -np.inf), bound_array(problem.ub, k, np.inf)
         # rows scaled to entries <= 1 (same feasible set): PIQP's absolute tolerances cannot be met on a
         # row like a cubic chain's far from the obstacle (|b| ~ 1e7), and it then fails a feasible QP
         w = 1.0 / np.maximum(1.0, np.maximum(np.abs(A).max(-1, initial=0.0), np.abs(b)))  # (B, q)
@@ -98,17 +99,6 @@ class PiqpQP(QPBackend):
         solved = solver.solve() == piqp.PIQP_SOLVED
         return solver.result.x.copy(), solved  # result.x is a view of the solver's memory
 
-
-def _array(t: Tensor) -> np.ndarray:
-    """``t`` as a C-ordered float64 numpy array on the CPU."""
-    return np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())
-
-
-def _bound(bound: Tensor | None, like: np.ndarray, fill: float) -> np.ndarray:
-    """The bound shaped like ``like: (B, m)``; ``fill`` (±inf) where none is given."""
-    if bound is None:
-        return np.full(like.shape, fill)
-    return np.broadcast_to(_array(bound), like.shape)
 
 
 def _fortran(M: np.ndarray) -> np.ndarray:

@@ -11,6 +11,8 @@ from torch import Tensor
 from hocbf.errors import ConfigError
 from hocbf.qp import INFEASIBLE, OPTIMAL, Policy, QPBackend, QPProblem, QPResult
 
+from ._numpy_qp import as_array
+
 #: a returned solution that violates a constraint or the box by more than this is not one
 VIOLATION_TOL = 1e-7
 
@@ -43,7 +45,7 @@ class QpsolversQP(QPBackend):
 
     def solve(self, problem: QPProblem) -> QPResult:
         """``u: (B, m)``, ``status: (B,)``, ``slack: (B, q)``."""
-        k, A, b = _array(problem.u_nom), _array(problem.A), _array(problem.b)
+        k, A, b = as_array(problem.u_nom), as_array(problem.A), as_array(problem.b)
         lb, ub = _bound(problem.lb, k), _bound(problem.ub, k)
         B, q, m = A.shape
         u, slack = np.empty((B, m)), np.zeros((B, q))
@@ -92,14 +94,9 @@ class QpsolversQP(QPBackend):
         return qpsolvers.solve_qp(P, q, G, h, lb=lb, ub=ub, solver=self.solver, **self.solver_options)
 
 
-def _array(t: Tensor) -> np.ndarray:
-    """``t`` as a C-ordered float64 numpy array on the CPU."""
-    return np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())
-
-
 def _bound(bound: Tensor | None, like: np.ndarray) -> np.ndarray | None:
     """The bound shaped like ``like: (B, m)``, or None."""
-    return None if bound is None else np.broadcast_to(_array(bound), like.shape)
+    return None if bound is None else np.broadcast_to(as_array(bound), like.shape)
 
 
 def _row(bound: np.ndarray | None, i: int) -> np.ndarray | None:
