@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
@@ -11,7 +12,7 @@ from torch import Tensor
 
 from . import taylor
 from .barrier import Barrier
-from .class_k import ClassK, Linear, as_class_k
+from .class_k import ClassK, Linear, as_class_k, check_class_k
 from .errors import ConfigError, HocbfError, NonFiniteError, RelativeDegreeError, ShapeError
 from .jet import Jet, jet_function, lie_gain
 from .system import System
@@ -103,7 +104,12 @@ class HOCBF:
                 "fix the declaration or the barrier")
         r = self.relative_degree = detected
         self.alphas = [as_class_k(a) for a in _per_order(alphas, r, "alphas")]
-        self.c = _numbers(_per_order(c, r, "c"), "HOCBF constants c")
+        for j, alpha in enumerate(self.alphas):
+            check_class_k(alpha, f"HOCBF alphas[{j}] of {barrier.name}")
+        constants = _per_order(c, r, "c")
+        if any(isinstance(v, (str, bool)) for v in constants):
+            raise ConfigError(f"HOCBF constants c must be numbers, got c = {c!r}")
+        self.c = _numbers(constants, "HOCBF constants c")
         bad = [v for v in self.c if not 0 < v < math.inf]
         if bad:
             raise ConfigError(f"HOCBF constants c_j must be > 0 and finite, got c = {self.c}")
@@ -143,20 +149,33 @@ class HOCBF:
         """Constants ``c_j`` so that every start ``x0: (B, n)`` lies in ``∩ Int(C_j)`` (Proposition 1).
 
         Recursively ``c_j = max(0, max_x0 −ψ'_{j-1}/α_j(ψ_{j-1})) + margin``; ``c_r`` does the same
-        for the top constraint under ``controller`` (``u = 0`` if none).
+        for the top constraint under ``controller`` (``u = 0`` if none). ``margin > 0`` (finite) keeps
+        every start strictly inside each ``C_j`` (with ``0`` the worst start would lie on a boundary).
         """
+        name = f"HOCBF.for_initial_set({barrier.name})"
+        if isinstance(margin, bool) or not isinstance(margin, numbers.Real) or not 0 < margin < math.inf:
+            raise ConfigError(f"{name}: margin must be a finite number > 0 (it keeps the starts strictly inside "
+                              f"every C_j; c_j = its bound + margin), got margin = {margin!r}")
         probe = cls(barrier, system, alphas, c=1.0, **kwargs)
+        x0 = _check_starts(name, system, x0)
         r, t = probe.relative_degree, torch.full((x0.shape[0],), float(t0), dtype=x0.dtype)
         jet = probe.jet(x0, t)
         if not bool((jet.values[:, 0] > 0).all()):
-            raise ConfigError(f"for_initial_set: {int((jet.values[:, 0] <= 0).sum())} start(s) are not in "
+            raise ConfigError(f"{name}: {int((jet.values[:, 0] <= 0).sum())} start(s) are not in "
                               f"Int(C_1) (h <= 0 for {barrier.name})")
         u = controller(x0, t) if controller is not None else torch.zeros(x0.shape[0], system.control_dim, dtype=x0.dtype)
-        h_series = taylor.from_derivatives([*jet.values.unbind(1), jet.top(u)])
+        if not isinstance(u, Tensor) or tuple(u.shape) != (x0.shape[0], system.control_dim):
+            got = tuple(u.shape) if isinstance(u, Tensor) else type(u).__name__
+            raise ShapeError(f"{name}: controller(x0, t) returned {got}, expected {(x0.shape[0], system.control_dim)}")
+        h_series = taylor.from_derivatives([*jet.values.unbind(1), jet.top(u.to(x0.dtype))])
         psi, c = h_series, []
         for j in range(r):
             value, rate = psi[0], psi[1]
             ratio = -rate / probe.alphas[j](value)
+            if not bool(torch.isfinite(ratio).all()):
+                i = int(torch.nonzero(~torch.isfinite(ratio))[0])
+                raise NonFiniteError(f"{name}: psi_{j} or its rate is NaN/inf at start {i} (x0 = {x0[i].tolist()}), "
+                                     f"so c_{j + 1} has no finite bound there")
             c.append(max(0.0, float(ratio.max())) + margin)
             psi = _chain_step(psi, probe.alphas[j], c[-1])
         probe.c = c
@@ -233,6 +252,22 @@ class HOCBF:
     def __repr__(self) -> str:
         kind = f"K={self.K}" if self.K is not None else f"alphas={self.alphas}, c={self.c}"
         return f"HOCBF({self.barrier.name} on {self.system.name}, r={self.relative_degree}, {kind})"
+
+
+def _check_starts(name: str, system: System, x0) -> Tensor:
+    """``x0`` as a finite floating batch ``(B, n)`` of ``system``'s states, or an error naming what is wrong."""
+    if not isinstance(x0, Tensor):
+        raise ConfigError(f"{name}: x0 must be a torch tensor of starts (B, {system.state_dim}), got "
+                          f"{type(x0).__name__} (use torch.as_tensor(x0, dtype=torch.float64))")
+    if x0.ndim != 2 or x0.shape[1] != system.state_dim or x0.shape[0] == 0:
+        raise ShapeError(f"{name}: x0 must have shape (B >= 1, {system.state_dim}) for {system.name}, got "
+                         f"{tuple(x0.shape)} (one start: x0[None])")
+    if not x0.is_floating_point():
+        raise ConfigError(f"{name}: x0 must be floating point, got {x0.dtype} (use x0.double())")
+    if not bool(torch.isfinite(x0).all()):
+        i = int(torch.nonzero(~torch.isfinite(x0).all(1))[0])
+        raise NonFiniteError(f"{name}: start {i} of x0 is NaN/inf: {x0[i].tolist()}")
+    return x0
 
 
 def _chain_step(psi: taylor.Series, alpha: ClassK, c: float) -> taylor.Series:

@@ -101,6 +101,35 @@ class FunctionClassK(ClassK):
         return f"FunctionClassK({self._name})"
 
 
+#: where `check_class_k` samples ``α``: a grid over [-10, 10] through 0
+SAMPLES = 401
+
+
+def check_class_k(alpha: ClassK, name: str = "alpha") -> None:
+    """Refuse an ``alpha`` that is not extended class-K on samples: ``α(0) ≠ 0``, not strictly increasing,
+    NaN/inf, or not elementwise (the error names ``name``)."""
+    s = torch.linspace(-10.0, 10.0, SAMPLES, dtype=torch.float64)  # the middle sample is exactly 0
+    try:
+        v = alpha(s)
+    except Exception as exc:  # a user function that fails on a plain tensor
+        raise ConfigError(f"{name} = {alpha!r} failed on sample values s: {type(exc).__name__}: {exc}") from exc
+    if not isinstance(v, Tensor) or tuple(v.shape) != tuple(s.shape):
+        got = tuple(v.shape) if isinstance(v, Tensor) else type(v).__name__
+        raise ConfigError(f"{name} = {alpha!r} must map a tensor elementwise: s of shape {tuple(s.shape)} gave {got}")
+    v = v.to(torch.float64)
+    if not bool(torch.isfinite(v).all()):
+        i = int(torch.nonzero(~torch.isfinite(v))[0])
+        raise ConfigError(f"{name} = {alpha!r} is NaN/inf at s = {float(s[i]):g}; a class-K function is finite")
+    zero = float(v[SAMPLES // 2])
+    if abs(zero) > 1e-12:
+        raise ConfigError(f"{name} = {alpha!r} is not class-K: alpha(0) = {zero:.6g}, it must be 0")
+    step = v[1:] - v[:-1]
+    if not bool((step > 0).all()):
+        i = int(torch.nonzero(step <= 0)[0])
+        raise ConfigError(f"{name} = {alpha!r} is not class-K: it must increase strictly, but alpha({float(s[i]):g}) = "
+                          f"{float(v[i]):.6g} and alpha({float(s[i + 1]):g}) = {float(v[i + 1]):.6g}")
+
+
 def as_class_k(alpha: ClassK | Callable[[Tensor], Tensor] | str) -> ClassK:
     """A `ClassK` from an instance, a plain function, or a registered name (``"linear"``)."""
     if isinstance(alpha, ClassK):

@@ -1,7 +1,10 @@
 """Compile generated C once per source text, cached on disk, and load it with ctypes.
 
-The cache key is the SHA-256 of the source and the compiler command, so a changed parameter
-(which changes the constants in the source) can never load a stale library.
+The cache key is the SHA-256 of the source, the compiler (path and ``--version``), its flags and
+the platform (OS, machine, Python ABI), so a changed parameter (which changes the constants in the
+source), another compiler or another machine sharing the folder can never load a stale library.
+A cached library that does not load (truncated, foreign) is rebuilt; an unwritable cache folder
+falls back, with a `CacheWarning`, to a private temporary one.
 Set ``HOCBF_CACHE_DIR`` to move the cache, ``HOCBF_CC`` (or ``CC``) to pick the compiler.
 """
 from __future__ import annotations
@@ -9,9 +12,13 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
+import platform
 import shutil
 import subprocess
+import sys
+import sysconfig
 import tempfile
+import warnings
 from functools import lru_cache
 from pathlib import Path
 
@@ -20,7 +27,11 @@ FLAGS = ("-O2", "-shared", "-fPIC", "-ffp-contract=off", "-fno-math-errno", "-st
 
 
 class BuildError(RuntimeError):
-    """No C compiler, or the generated C did not compile."""
+    """No C compiler, or the generated C did not compile or load."""
+
+
+class CacheWarning(UserWarning):
+    """The kernel cache folder could not be used; kernels are built in a temporary folder instead."""
 
 
 @lru_cache(maxsize=1)
@@ -41,7 +52,31 @@ def cache_dir() -> Path:
     return Path(root)
 
 
+@lru_cache(maxsize=8)
+def compiler_identity(cc: str) -> str:
+    """The first line of ``cc --version`` (empty if it prints none): two compilers at one path differ here."""
+    try:
+        proc = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.SubprocessError):
+        return ""
+    return (proc.stdout or proc.stderr).strip().splitlines()[0] if (proc.stdout or proc.stderr).strip() else ""
+
+
+def platform_tag() -> str:
+    """The OS, machine and Python ABI the libraries are built for."""
+    return "|".join([sys.platform, platform.machine(), sys.implementation.cache_tag or "",
+                     str(sysconfig.get_config_var("SOABI") or "")])
+
+
+def cache_key(source: str, cc: str) -> str:
+    """The cache key of ``source`` compiled by ``cc`` here: 32 hex digits."""
+    parts = [source, cc, compiler_identity(cc), platform_tag(), *FLAGS]
+    return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:32]
+
+
 _loaded: dict[str, ctypes.CDLL] = {}
+#: the private folder used once the cache folder proved unwritable (for this process)
+_fallback: list[Path] = []
 
 
 def build(source: str) -> ctypes.CDLL:
@@ -49,20 +84,46 @@ def build(source: str) -> ctypes.CDLL:
     cc = compiler()
     if cc is None:
         raise BuildError("no C compiler found (set HOCBF_CC or CC, or install gcc)")
-    key = hashlib.sha256("\0".join([source, cc, *FLAGS]).encode()).hexdigest()[:32]
+    key = cache_key(source, cc)
     if key in _loaded:
         return _loaded[key]
-    folder = cache_dir()
+    folder = _fallback[0] if _fallback else cache_dir()
+    try:
+        lib = _cached(folder, key, source, cc)
+    except OSError as exc:  # an unwritable or broken cache folder: build privately, once per process
+        if _fallback:
+            raise BuildError(f"cannot build a kernel in {folder}: {exc}") from exc
+        _fallback.append(Path(tempfile.mkdtemp(prefix="hocbf-kernels-")))
+        warnings.warn(f"hocbf kernel cache {folder} is not usable ({type(exc).__name__}: {exc}); building in "
+                      f"{_fallback[0]} for this process (set HOCBF_CACHE_DIR to a writable folder)", CacheWarning,
+                      stacklevel=2)
+        lib = _cached(_fallback[0], key, source, cc)
+    _loaded[key] = lib
+    return lib
+
+
+def _cached(folder: Path, key: str, source: str, cc: str) -> ctypes.CDLL:
+    """Load ``k{key}.so`` from ``folder``, compiling it if absent or if it does not load (then once more)."""
     lib = folder / f"k{key}.so"
-    if not lib.exists():
-        folder.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=folder) as tmp:
-            src = Path(tmp) / "kernel.c"
-            src.write_text(source)
-            out = Path(tmp) / "kernel.so"
-            proc = subprocess.run([cc, *FLAGS, "-o", str(out), str(src), "-lm"], capture_output=True, text=True)
-            if proc.returncode != 0:
-                raise BuildError(f"{cc} failed on a generated kernel: {proc.stderr.strip()[:2000]}")
-            os.replace(out, lib)  # atomic: a concurrent build of the same key is harmless
-    _loaded[key] = ctypes.CDLL(str(lib))
-    return _loaded[key]
+    if lib.exists():
+        try:
+            return ctypes.CDLL(str(lib))
+        except OSError:  # truncated or foreign: replace it
+            lib.unlink(missing_ok=True)
+    _compile(folder, lib, source, cc)
+    try:
+        return ctypes.CDLL(str(lib))
+    except OSError as exc:
+        raise BuildError(f"{cc} built {lib}, but it does not load: {exc}") from exc
+
+
+def _compile(folder: Path, lib: Path, source: str, cc: str) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=folder) as tmp:
+        src = Path(tmp) / "kernel.c"
+        src.write_text(source)
+        out = Path(tmp) / "kernel.so"
+        proc = subprocess.run([cc, *FLAGS, "-o", str(out), str(src), "-lm"], capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise BuildError(f"{cc} failed on a generated kernel: {proc.stderr.strip()[:2000]}")
+        os.replace(out, lib)  # atomic: a concurrent build of the same key is harmless

@@ -8,6 +8,7 @@ for; loading it for another system or barrier is refused.
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from collections.abc import Sequence
@@ -105,6 +106,37 @@ def _check_target(path: Path, i: int, meta: dict[str, Any], system: System | Non
                                   f"{barrier!r}; retrain for this barrier")
 
 
+#: buffers that divide or scale: a zero or negative one is a damaged checkpoint
+POSITIVE_BUFFERS = ("in_std", "out_scale")
+
+
+def _check_values(path: Path, i: int, state: dict[str, Any], cfg: dict[str, Any]) -> None:
+    """Refuse weights or buffers that are NaN/inf, a negative margin (it would switch the filter off), a
+    non-positive scale, and a malformed ``use_margin``, ``margin_calibration`` or ``training_rows``."""
+    for name, value in state.items():
+        if isinstance(value, torch.Tensor) and value.is_floating_point() and not bool(torch.isfinite(value).all()):
+            raise CheckpointError(f"{path} residual {i}: {name} holds NaN/inf; refusing a damaged model")
+    margin = state.get("margin")
+    if isinstance(margin, torch.Tensor) and margin.numel() == 1 and float(margin) < 0:
+        raise CheckpointError(f"{path} residual {i}: margin = {float(margin):.6g} < 0 would loosen the HOCBF "
+                              "constraint (a margin only tightens it: a >= 0 calibrated value); refusing it")
+    for name in POSITIVE_BUFFERS:
+        value = state.get(name)
+        if isinstance(value, torch.Tensor) and value.is_floating_point() and bool((value <= 0).any()):
+            raise CheckpointError(f"{path} residual {i}: {name} must be > 0, got {value.tolist()}")
+    if not isinstance(cfg.get("use_margin", True), bool):
+        raise CheckpointError(f"{path} residual {i}: use_margin must be true or false, got {cfg['use_margin']!r}")
+    cal = cfg.get("margin_calibration")
+    if cal is not None and not (isinstance(cal, dict) and all(
+            isinstance(cal.get(k), (int, float)) and not isinstance(cal.get(k), bool) and math.isfinite(cal[k])
+            for k in ("margin", "n", "nominal", "achieved"))):
+        raise CheckpointError(f"{path} residual {i}: margin_calibration must be a table with finite margin, n, "
+                              f"nominal and achieved, got {cal!r}")
+    rows = cfg.get("training_rows")
+    if rows is not None and (isinstance(rows, bool) or not isinstance(rows, int) or rows < 0):
+        raise CheckpointError(f"{path} residual {i}: training_rows must be a count, got {rows!r}")
+
+
 def load_residuals(path: str | os.PathLike, cbfs: HOCBF | Sequence[HOCBF] | None = None, *,
                    system: System | None = None, barriers: Sequence[Barrier] | None = None,
                    features: Sequence[Features | None] | None = None) -> list[MLPResidual]:
@@ -137,6 +169,7 @@ def load_residuals(path: str | os.PathLike, cbfs: HOCBF | Sequence[HOCBF] | None
                                 orders=cfg["orders"], hidden=cfg["hidden"], activation=cfg["activation"],
                                 dtype=cfg["dtype"], meta=meta)
             model.load_state_dict(entry["state_dict"])
+            _check_values(path, i, entry["state_dict"], cfg)
             n = system.state_dim if system is not None else meta.get("state_dim")
             if isinstance(n, int):  # one forward pass: a config at odds with its weights fails here, not later
                 with torch.no_grad():
@@ -145,7 +178,8 @@ def load_residuals(path: str | os.PathLike, cbfs: HOCBF | Sequence[HOCBF] | None
             raise
         except (IndexError, KeyError, RuntimeError, TypeError, ValueError) as exc:
             raise CheckpointError(f"{path} residual {i} does not match its own config: {exc}") from exc
-        model.use_margin = bool(cfg.get("use_margin", True))
+        model.use_margin = cfg.get("use_margin", True)
+        model.margin_calibration, model.training_rows = cfg.get("margin_calibration"), cfg.get("training_rows")
         out.append(model)
     return out
 

@@ -7,10 +7,18 @@ overestimate ``ψ_r^learned − ψ_r^measured`` near the boundary (the rows of s
 taken per held-out trajectory (its largest error) by default: tightening the constraint to
 ``a·u >= b + ε`` then covers a whole run's error with probability ``>= q`` when runs are
 exchangeable. A per-row quantile (``scope="row"``) is smaller but its rows are correlated.
+
+With ``n`` held-out scores the rank ``k = ⌈(n+1)q⌉`` exists only for ``n >= q/(1−q)`` (19 for
+``q = 0.95``); below that the largest score is all there is, and it covers a new run with
+probability ``n/(n+1)`` only. `Calibration` reports that achieved level next to the nominal ``q``;
+``policy="warn"`` warns about the shortfall, ``"raise"`` refuses it.
 """
 from __future__ import annotations
 
 import math
+import warnings
+from dataclasses import asdict, dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -21,6 +29,54 @@ from hocbf.jet import Jet
 from hocbf.residual import ResidualModel
 
 SCOPES = ("trajectory", "row")
+#: what a calibration on too few held-out scores for its quantile does
+POLICIES = ("warn", "raise")
+
+
+class CoverageWarning(UserWarning):
+    """A conformal margin calibrated on too few held-out scores: it covers less than the nominal quantile."""
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """A conformal margin and what it rests on: ``n`` held-out scores (trajectories or rows by ``scope``,
+    from ``rows`` rows), the ``nominal`` quantile ``q``, the rank ``k`` used and the ``achieved`` coverage
+    ``k/(n+1)`` (``>= nominal`` unless ``n`` is too small for ``q``)."""
+
+    margin: float
+    n: int
+    rows: int
+    scope: str
+    nominal: float
+    rank: int
+    achieved: float
+
+    @property
+    def short(self) -> bool:
+        """Whether the achieved coverage is below the nominal one."""
+        return self.achieved < self.nominal
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able fields (what a checkpoint and a results table keep)."""
+        return asdict(self)
+
+
+def conformal_rank(n: int, quantile: float) -> tuple[int, float]:
+    """The rank ``k = min(n, ⌈(n+1)q⌉)`` of the split-conformal ``quantile`` of ``n`` scores and its coverage ``k/(n+1)``."""
+    if not (0 < quantile < 1):
+        raise ConfigError(f"margin quantile must be in (0, 1), got {quantile}")
+    if n < 1:
+        raise ConfigError("conformal calibration needs at least one held-out row")
+    k = min(n, math.ceil((n + 1) * quantile))
+    return k, k / (n + 1)
+
+
+def scores_needed(quantile: float) -> int:
+    """The fewest held-out scores whose conformal ``quantile`` reaches coverage ``quantile``."""
+    n = max(1, math.floor(quantile / (1 - quantile)) - 1)
+    while math.ceil((n + 1) * quantile) > n:
+        n += 1
+    return n
 
 
 def constraint_value(cbf: HOCBF, jet: Jet, u: Tensor) -> Tensor:
@@ -51,26 +107,47 @@ def constraint_errors(cbf: HOCBF, residual: ResidualModel | None, x: Tensor, t: 
     return constraint_value(cbf, jet, u) - constraint_value(cbf, measured, u)
 
 
-def conformal_quantile(scores: Tensor, quantile: float) -> float:
-    """The split-conformal upper ``quantile`` of ``scores: (N,)``: the ``⌈(N+1)q⌉``-th smallest (or the largest)."""
-    if not (0 < quantile < 1):
-        raise ConfigError(f"margin quantile must be in (0, 1), got {quantile}")
-    n = scores.numel()
-    if n == 0:
-        raise ConfigError("conformal calibration needs at least one held-out row")
-    k = min(n, math.ceil((n + 1) * quantile))
+def conformal_quantile(scores: Tensor, quantile: float, policy: str = "warn", what: str = "margin") -> float:
+    """The split-conformal upper ``quantile`` of ``scores: (N,)``: the ``⌈(N+1)q⌉``-th smallest.
+
+    Too few scores for ``quantile`` (``N < q/(1−q)``): the largest, with a `CoverageWarning`
+    (``policy="warn"``) or a `ConfigError` (``"raise"``) naming the achieved coverage ``N/(N+1)``.
+    """
+    k, achieved = conformal_rank(scores.numel(), quantile)
+    _check_coverage(scores.numel(), quantile, achieved, policy, what)
     return float(torch.sort(scores.flatten()).values[k - 1])
 
 
+def _check_coverage(n: int, quantile: float, achieved: float, policy: str, what: str) -> None:
+    if policy not in POLICIES:
+        raise ConfigError(f"margin policy must be one of {POLICIES}, got {policy!r}")
+    if achieved >= quantile:
+        return
+    message = (f"{what}: {n} held-out score(s) are too few for the conformal quantile {quantile:g} (it needs "
+               f"{scores_needed(quantile)}); the margin is their largest, which covers a new one with probability "
+               f"{achieved:.3g} only. Hold out more (TrainConfig.trajectories, calib_fraction) or lower "
+               "margin_quantile")
+    if policy == "raise":
+        raise ConfigError(message + " (margin_policy = 'raise')")
+    warnings.warn(message, CoverageWarning, stacklevel=3)
+
+
 def calibrate_margin(cbf: HOCBF, residual: ResidualModel | None, rows: dict[str, Tensor], quantile: float = 0.95,
-                     near: float = 0.25, scope: str = "trajectory") -> float:
-    """``ε >= 0``: the conformal ``quantile`` of the constraint error near the boundary.
+                     near: float = 0.25, scope: str = "trajectory", policy: str = "warn") -> float:
+    """``ε >= 0``: the conformal ``quantile`` of the constraint error near the boundary (`margin_calibration`)."""
+    return margin_calibration(cbf, residual, rows, quantile, near, scope, policy).margin
+
+
+def margin_calibration(cbf: HOCBF, residual: ResidualModel | None, rows: dict[str, Tensor], quantile: float = 0.95,
+                       near: float = 0.25, scope: str = "trajectory", policy: str = "warn") -> Calibration:
+    """The `Calibration` of ``ε >= 0``, the conformal ``quantile`` of the constraint error near the boundary.
 
     ``rows`` holds held-out ``x, t, u, h, targets`` and optionally ``u_lower`` and ``trajectory``
     (e.g. `ReplayBuffer.rows`); the ``near`` fraction of them with the smallest ``|h|`` are scored.
     ``scope="trajectory"`` scores each held-out trajectory by its largest error there (the
     trajectories, not their correlated rows, are exchangeable: ``ε`` then covers a whole run with
-    probability ``>= quantile``); ``"row"`` scores rows.
+    probability ``>= quantile``); ``"row"`` scores rows. Too few scores for ``quantile``: see
+    `conformal_quantile` (``policy``).
     """
     if not (0 < near <= 1):
         raise ConfigError(f"margin near-boundary fraction must be in (0, 1], got {near}")
@@ -78,6 +155,8 @@ def calibrate_margin(cbf: HOCBF, residual: ResidualModel | None, rows: dict[str,
         raise ConfigError(f"margin scope must be one of {SCOPES}, got {scope!r}")
     h = rows["h"]
     n = h.numel()
+    if n == 0:
+        raise ConfigError(f"conformal calibration of {cbf.barrier.name} needs at least one held-out row")
     k = min(n, max(math.ceil(near * n), 20))
     idx = torch.argsort(h.abs())[:k]
     pick = {name: rows[name][idx] for name in ("x", "t", "u", "h", "targets")}
@@ -89,4 +168,11 @@ def calibrate_margin(cbf: HOCBF, residual: ResidualModel | None, rows: dict[str,
         _, group = torch.unique(rows["trajectory"][idx], return_inverse=True)
         errors = torch.full((int(group.max()) + 1,), -torch.inf, dtype=errors.dtype).scatter_reduce(
             0, group, errors, reduce="amax")
-    return max(0.0, conformal_quantile(errors, quantile))
+    if not bool(torch.isfinite(errors).all()):
+        bad = int(torch.nonzero(~torch.isfinite(errors))[0])
+        raise ConfigError(f"conformal margin of {cbf.barrier.name}: the constraint error of held-out {scope} {bad} is "
+                          "NaN/inf; the held-out rows hold non-finite or overflowing values")
+    what = f"conformal margin of {cbf.barrier.name} ({scope} scores)"
+    eps = max(0.0, conformal_quantile(errors, quantile, policy, what))
+    rank, achieved = conformal_rank(errors.numel(), quantile)
+    return Calibration(eps, int(errors.numel()), int(k), scope, float(quantile), rank, achieved)

@@ -24,7 +24,9 @@ class MLPResidual(ResidualModel):
 
     The network sees ``features(x, t)`` standardized by ``in_mean, in_std`` and outputs
     ``Δ = out_mean + out_scale·o``, ``Σ = sigma_scale·o`` (buffers, set by `set_standardization`).
-    ``margin`` (a calibrated scalar buffer) tightens the constraint while ``use_margin`` is on.
+    ``margin`` (a calibrated scalar buffer) tightens the constraint while ``use_margin`` is on;
+    ``margin_calibration`` (`hocbf.learning.margin.Calibration.to_dict`) says what it rests on and
+    ``training_rows`` how many rows the last fit used (both ``None`` until set, both saved).
 
     Args:
         relative_degree: ``r`` of the barrier.
@@ -71,6 +73,8 @@ class MLPResidual(ResidualModel):
         self.register_buffer("sigma_scale", torch.ones(control_dim, dtype=f64))
         self.register_buffer("margin", torch.zeros((), dtype=f64))
         self.use_margin = True
+        self.margin_calibration: dict[str, Any] | None = None
+        self.training_rows: int | None = None
 
     @classmethod
     def for_hocbf(cls, cbf: HOCBF, *, orders: Orders = "all", hidden: Sequence[int] = (200, 200),
@@ -137,7 +141,8 @@ class MLPResidual(ResidualModel):
         spec = self.features.spec() if isinstance(self.features, StateFeatures) else None
         return {"relative_degree": self.relative_degree, "control_dim": self.control_dim, "in_dim": self.in_dim,
                 "orders": self.orders, "hidden": self.hidden, "activation": self.activation,
-                "dtype": self.dtype_name, "features": spec, "use_margin": self.use_margin, "meta": self.meta}
+                "dtype": self.dtype_name, "features": spec, "use_margin": self.use_margin, "meta": self.meta,
+                "margin_calibration": self.margin_calibration, "training_rows": self.training_rows}
 
     def extra_repr(self) -> str:
         return (f"r={self.relative_degree}, m={self.control_dim}, orders={self.orders!r}, "

@@ -30,7 +30,7 @@ from hocbf.system import System
 
 from .buffer import ReplayBuffer
 from .exploration import ExplorationNoise
-from .margin import SCOPES, calibrate_margin
+from .margin import POLICIES, SCOPES, margin_calibration
 from .mlp import ACTIVATIONS, DTYPES, MLPResidual
 from .targets import METHODS, Differentiator, differentiate
 
@@ -73,6 +73,7 @@ class TrainConfig:
     margin_quantile: float = 0.95
     margin_near: float = 0.25
     margin_scope: str = "trajectory"
+    margin_policy: str = "warn"
     calib_fraction: float = 0.25
     diff_method: str = "central"
     diff_step: int = 1
@@ -105,6 +106,7 @@ class TrainConfig:
             ("orders", self.orders in ORDERS, f"one of {ORDERS}"),
             ("margin", self.margin in MARGINS, f"one of {MARGINS}"),
             ("margin_scope", self.margin_scope in SCOPES, f"one of {SCOPES}"),
+            ("margin_policy", self.margin_policy in POLICIES, f"one of {POLICIES}"),
             ("diff_method", self.diff_method in METHODS, f"one of {METHODS}"),
             ("activation", self.activation in ACTIVATIONS, f"one of {sorted(ACTIVATIONS)}"),
             ("dtype", self.dtype in DTYPES, f"one of {sorted(DTYPES)}"),
@@ -136,8 +138,9 @@ class TrainConfig:
 class TrainResult:
     """What a training returns: one residual per barrier (margin set when ``config.margin`` is on),
     the replay ``buffer``, wall ``seconds``, per-barrier held-out ``rmse`` of ``h^(r)`` (``"learned"``
-    and ``"nominal"`` against the measured targets, and ``"rows"``), the applied ``margins``, and the
-    held-out ``calibration`` trajectory ids."""
+    and ``"nominal"`` against the measured targets, and ``"rows"``), the applied ``margins``, the
+    held-out ``calibration`` trajectory ids, and per barrier the margin's ``coverage``
+    (`Calibration.to_dict`: held-out ``n``, ``nominal`` and ``achieved`` coverage; ``None`` when the margin is off)."""
 
     residuals: list[MLPResidual]
     buffer: ReplayBuffer
@@ -146,6 +149,7 @@ class TrainResult:
     margins: list[float]
     config: TrainConfig = field(default_factory=TrainConfig)
     calibration: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    coverage: list[dict[str, Any] | None] = field(default_factory=list)
 
     @property
     def residual_rmse(self) -> float:
@@ -225,6 +229,7 @@ def fit_residual(model: MLPResidual, cbf: HOCBF, rows: dict[str, Tensor], config
     epochs = max(config.epochs, math.ceil(config.min_steps / batches))
     make_trainer(config, epochs=epochs).fit(learner, datamodule=dm)
     model.cpu()
+    model.training_rows = int(len(data["x"]))
 
 
 @torch.no_grad()
@@ -256,7 +261,10 @@ def split_counts(total: int, parts: int) -> list[int]:
 
 def finish(cbfs: Sequence[HOCBF], models: list[MLPResidual], buffer: ReplayBuffer, calib: np.ndarray,
            config: TrainConfig) -> tuple[list[dict[str, float]], list[float]]:
-    """Held-out RMSE per barrier and the calibrated margins, set on the models (0 when ``margin="off"``)."""
+    """Held-out RMSE per barrier and the calibrated margins, set on the models (0 when ``margin="off"``).
+
+    Each model keeps its margin's `Calibration` as ``model.margin_calibration`` (a dict, saved in checkpoints).
+    """
     rmse, margins = [], []
     for i, (cbf, model) in enumerate(zip(cbfs, models)):
         rows = buffer.rows(i, calib)
@@ -264,10 +272,11 @@ def finish(cbfs: Sequence[HOCBF], models: list[MLPResidual], buffer: ReplayBuffe
             raise ConfigError(f"no held-out rows for barrier {i} ({cbf.barrier.name}): the calibration trajectories "
                               "were too short to differentiate; raise steps or calib_fraction")
         rmse.append(heldout_rmse(cbf, model, rows))
-        eps = 0.0
+        eps, model.margin_calibration = 0.0, None
         if config.margin == "conformal":
-            eps = calibrate_margin(cbf, model.without_margin(), rows, config.margin_quantile, config.margin_near,
-                                   config.margin_scope)
+            cal = margin_calibration(cbf, model.without_margin(), rows, config.margin_quantile, config.margin_near,
+                                     config.margin_scope, config.margin_policy)
+            eps, model.margin_calibration = cal.margin, cal.to_dict()
         model.margin.fill_(eps)
         model.use_margin = True
         margins.append(eps)
@@ -328,4 +337,5 @@ def train_residuals(real: System, nominal_filter: SafetyFilter, sample_starts: C
             raise ConfigError(f"no training rows for {bad}: every rollout was too short to differentiate "
                               f"(fewer than {2 * diff.reach(max(c.relative_degree for c in cbfs)) + 1} samples)")
         rmse, margins = finish(cbfs, models, buffer, calib, config)
-    return TrainResult(models, buffer, time.perf_counter() - start, rmse, margins, config, calib)
+    return TrainResult(models, buffer, time.perf_counter() - start, rmse, margins, config, calib,
+                       [m.margin_calibration for m in models])
