@@ -168,6 +168,11 @@ class HOCBF:
             got = tuple(u.shape) if isinstance(u, Tensor) else type(u).__name__
             raise ShapeError(f"{name}: controller(x0, t) returned {got}, expected {(x0.shape[0], system.control_dim)}")
         h_series = taylor.from_derivatives([*jet.values.unbind(1), jet.top(u.to(x0.dtype))])
+        finite = torch.stack([torch.isfinite(v) for v in h_series], 1).all(1)
+        if not bool(finite.all()):
+            i = int(torch.nonzero(~finite)[0])
+            raise NonFiniteError(f"{name}: h or a derivative of it is NaN/inf at start {i} (x0 = {x0[i].tolist()}), "
+                                 "so no finite c_j puts it inside the sets")
         psi, c = h_series, []
         for j in range(r):
             value, rate = psi[0], psi[1]

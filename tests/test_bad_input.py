@@ -537,3 +537,65 @@ def test_study_file_that_is_not_text(tmp_path):
 def test_study_file_that_is_a_folder(tmp_path):
     raises(ConfigError, lambda: load_study(tmp_path), str(tmp_path), "cannot be read")
 
+
+
+# --- issue 14: for_initial_set, class-K alphas, c -----------------------------------------------------------
+
+START = torch.tensor([[3.0, 0.0, 0.0], [0.0, 3.0, 1.0]], dtype=F64)
+
+
+@pytest.mark.parametrize("margin", [-1, 0, 0.0, math.nan, math.inf, "0.1", True])
+def test_for_initial_set_margin_that_is_not_positive(unicycle, circle, margin):
+    """margin = -1 gave c < 0 (the filter collided); margin = 0 gave c = inf and a misleading error."""
+    raises(ConfigError, lambda: HOCBF.for_initial_set(circle, unicycle, "linear", START, margin=margin),
+           "for_initial_set(circle)", "margin must be a finite number > 0", repr(margin))
+
+
+@pytest.mark.parametrize("x0, kind, words", [
+    ([[3.0, 0.0, 0.0]], ConfigError, ["x0 must be a torch tensor", "list"]),
+    (torch.zeros(3, dtype=F64), ShapeError, ["(B >= 1, 3)", "(3,)"]),
+    (torch.zeros(2, 2, dtype=F64), ShapeError, ["(2, 2)"]),
+    (torch.zeros(0, 3, dtype=F64), ShapeError, ["(0, 3)"]),
+    (torch.tensor([[3, 0, 0]]), ConfigError, ["floating point", "torch.int64"]),
+    (torch.tensor([[math.nan, 3.0, 0.0]], dtype=F64), NonFiniteError, ["start 0", "NaN/inf"]),
+    (torch.tensor([[3.0, 0.0, 0.0], [1e200, 0.0, 0.0]], dtype=F64), NonFiniteError, ["start 1", "NaN/inf"])])
+def test_for_initial_set_bad_starts(unicycle, circle, x0, kind, words):
+    """A start of 1e200 gave h = inf and a NaN bound that max(0, nan) turned into c = margin, silently."""
+    raises(kind, lambda: HOCBF.for_initial_set(circle, unicycle, "linear", x0), "for_initial_set(circle)", *words)
+
+
+def test_for_initial_set_controller_of_the_wrong_shape(unicycle, circle):
+    raises(ShapeError, lambda: HOCBF.for_initial_set(circle, unicycle, "linear", START,
+                                                     controller=lambda x, t: torch.zeros(len(x))),
+           "controller(x0, t) returned (2,)", "(2, 1)")
+
+
+def test_for_initial_set_puts_every_start_inside_every_set(unicycle, circle):
+    cbf = HOCBF.for_initial_set(circle, unicycle, "linear", START, margin=0.05)
+    assert all(0.05 <= c < math.inf for c in cbf.c)
+    assert bool((cbf.psi(START, torch.zeros(2, dtype=F64)) > 0).all())
+
+
+@pytest.mark.parametrize("alpha, words", [
+    (lambda s: s + 1.0, ["alpha(0) = 1", "must be 0"]),
+    (lambda s: -s, ["increase strictly", "alpha(-10) = 10"]),
+    (lambda s: s.clamp(min=0.0), ["increase strictly"]),
+    (lambda s: torch.sin(s), ["increase strictly"]),
+    (lambda s: s.sum(), ["elementwise", "()"]),
+    (lambda s: torch.log(s), ["NaN/inf"])])
+def test_alpha_that_is_not_class_k(unicycle, circle, alpha, words):
+    """A non-class-K alpha was accepted: the chain's sets then mean nothing (the test: α(0) = 0, increasing)."""
+    raises(ConfigError, lambda: HOCBF(circle, unicycle, alphas=["linear", alpha], c=1.0),
+           "HOCBF alphas[1] of circle", *words)
+
+
+def test_class_k_functions_pass_the_check(unicycle, circle):
+    from hocbf.class_k import Power
+
+    for alphas in ("linear", "cubic", Power(2.5), torch.tanh, lambda s: s + s**3, ["linear", torch.atan]):
+        assert HOCBF(circle, unicycle, alphas=alphas, c=2.0).relative_degree == 2
+
+
+@pytest.mark.parametrize("c", ["16", ["1", 2.0], [True, 1.0]])
+def test_chain_constants_given_as_text_or_booleans(unicycle, circle, c):
+    raises(ConfigError, lambda: HOCBF(circle, unicycle, c=c), "HOCBF constants c must be numbers")

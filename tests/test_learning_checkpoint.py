@@ -81,3 +81,36 @@ def test_truncated_and_foreign_files_are_refused(setup, tmp_path):
         load_residual(tmp_path / "missing.pt", cbf)
     with pytest.raises(CheckpointError, match="pass the barrier"):
         load_residual(path)  # obstacle-relative features need the barrier's center_at
+
+
+@pytest.mark.parametrize("name, value, words", [
+    ("margin", -1e9, ["margin = -1e+09 < 0", "loosen"]), ("margin", float("nan"), ["margin holds NaN/inf"]),
+    ("margin", float("inf"), ["margin holds NaN/inf"]), ("margin", -1e-6, ["< 0"]),
+    ("in_std", 0.0, ["in_std must be > 0"]), ("out_scale", -1.0, ["out_scale must be > 0"]),
+    ("net.0.weight", float("nan"), ["net.0.weight holds NaN/inf"]), ("sigma_scale", float("inf"), ["NaN/inf"])])
+def test_checkpoint_that_would_switch_the_filter_off_is_refused(setup, tmp_path, name, value, words):
+    """A margin of -1e9 made a >= b + margin always hold: it loaded and the filter was off."""
+    nominal, bar, cbf, model, x, t = setup
+    path = save_residual(tmp_path / "res.pt", model)
+    payload = torch.load(path, weights_only=True)
+    state = payload["entries"][0]["state_dict"]
+    state[name] = torch.full_like(state[name], value)
+    torch.save(payload, path)
+    with pytest.raises(CheckpointError) as info:
+        load_residual(path, cbf)
+    for word in [str(path), "residual 0", *words]:
+        assert word in str(info.value), (word, str(info.value))
+
+
+def test_checkpoint_keeps_the_margin_calibration(setup, tmp_path):
+    nominal, bar, cbf, model, x, t = setup
+    model.margin_calibration = {"margin": 0.0125, "n": 3, "rows": 40, "scope": "trajectory", "nominal": 0.95,
+                                "rank": 3, "achieved": 0.75}
+    model.training_rows = 123
+    loaded = load_residual(save_residual(tmp_path / "res.pt", model), cbf)
+    assert loaded.margin_calibration == model.margin_calibration and loaded.training_rows == 123
+    for bad in ({"n": "3"}, [1], {"margin": float("nan"), "n": 1, "nominal": 0.9, "achieved": 0.5}):
+        model.margin_calibration = bad
+        path = save_residual(tmp_path / "bad.pt", model)
+        with pytest.raises(CheckpointError, match="margin_calibration"):
+            load_residual(path, cbf)
