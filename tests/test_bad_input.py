@@ -599,3 +599,35 @@ def test_class_k_functions_pass_the_check(unicycle, circle):
 @pytest.mark.parametrize("c", ["16", ["1", 2.0], [True, 1.0]])
 def test_chain_constants_given_as_text_or_booleans(unicycle, circle, c):
     raises(ConfigError, lambda: HOCBF(circle, unicycle, c=c), "HOCBF constants c must be numbers")
+
+
+def test_plain_function_controller_is_wrapped(unicycle, scene):
+    from hocbf.controller import FunctionController, as_controller
+
+    cbf, filt, x, t = scene
+    ctrl = as_controller(lambda x, t: x[:, 2:3].numpy() * 0.0)  # array-likes become tensors of x's dtype
+    assert isinstance(ctrl, FunctionController) and ctrl.name == "<lambda>"
+    u = SafetyFilter(unicycle, [cbf], ctrl)(x, t)
+    assert u.shape == (2, 1) and u.dtype == F64
+    assert as_controller(filt.controller) is filt.controller
+    raises(ShapeError, lambda: SafetyFilter(unicycle, [cbf], as_controller(lambda x, t: torch.zeros(len(x))))(x, t),
+           "controller <lambda> returned (2,)", "(2, 1)")
+
+
+@pytest.mark.parametrize("bad, words", [("go-to-goal", ["is a name", "make_controller('go-to-goal'"]),
+                                        (3.0, ["function (x, t) -> u", "float"])])
+def test_controller_that_is_not_callable(bad, words):
+    from hocbf.controller import as_controller
+
+    raises(ConfigError, lambda: as_controller(bad), *words)
+
+
+def test_function_controller_that_fails_is_named(unicycle, scene):
+    from hocbf.controller import as_controller
+
+    def policy(x, t):
+        return x @ torch.ones(5, 1, dtype=x.dtype)
+
+    cbf, filt, x, t = scene
+    raises(ConfigError, lambda: as_controller(policy)(x, t), "controller policy(x, t) failed", "(2, 3)")
+    raises(ConfigError, lambda: as_controller(lambda x, t: object())(x, t), "must return a tensor", "object")

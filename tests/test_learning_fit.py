@@ -100,3 +100,26 @@ def test_too_short_and_missing_logs(tmp_path):
         fit_log(tmp_path / "nope.csv", nominal, cbf)
     with pytest.raises(LogError, match="too short"):
         fit_log(robot_log(runs=1, steps=30).iloc[:2], nominal, cbf, config=TrainConfig(epochs=1))
+
+
+def test_short_log_says_what_it_trained_and_calibrated_on(tmp_path):
+    """A 5-row log: 3 rows have targets, 2 train and 1 calibrates; that was silent, with a margin of 1 row."""
+    from hocbf import ConfigError
+    from hocbf.learning.margin import CoverageWarning
+
+    nominal, real, bar, cbf = _scene()
+    log = pd.DataFrame({"t": np.arange(5) * 0.2, "x0": np.linspace(2.0, 3.0, 5), "x1": np.ones(5),
+                        "x2": np.zeros(5), "u0": np.zeros(5)})
+    config = TrainConfig(epochs=1, min_steps=1, hidden=(4,))
+    with pytest.warns(CoverageWarning, match="circle.*1 held-out score.*probability 0.5 only"):
+        path = fit_log(log, nominal, [cbf], config=config, out=tmp_path / "res.pt")
+    (entry,), extra = read_checkpoint(path)
+    cal = entry["config"]["margin_calibration"]
+    assert (cal["n"], cal["rows"], cal["rank"], cal["nominal"], cal["achieved"]) == (1, 1, 1, 0.95, 0.5)
+    assert entry["config"]["training_rows"] == 2 and extra["rows"] == 3
+    (model,) = load_residuals(path, [cbf])
+    assert model.margin_calibration == cal and model.training_rows == 2
+    strict = TrainConfig(epochs=1, min_steps=1, hidden=(4,), margin_policy="raise")
+    with pytest.raises(ConfigError, match="too few.*margin_policy = 'raise'"):
+        fit_log(log, nominal, [cbf], config=strict, out=tmp_path / "strict.pt")
+    assert not (tmp_path / "strict.pt").exists()
