@@ -5,7 +5,7 @@ import json
 
 import pytest
 import torch
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 import hocbf
@@ -87,3 +87,52 @@ def test_flipped_bytes_are_refused_or_load_a_whole_model(tmp_path, data):
         raw[i] ^= data.draw(st.integers(1, 255))
     path.write_bytes(bytes(raw))
     refused_or_loaded(path)
+
+
+values = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.sampled_from([-1e9, -1e-12, 0.0, 1e300, -0.0]))
+
+
+@st.composite
+def tampered(draw):
+    """A saved model with some buffers or weights overwritten (NaN, inf, negative, huge) and maybe its
+    margin bookkeeping (use_margin, margin_calibration, training_rows) replaced."""
+    model = MLPResidual.for_hocbf(CBF, hidden=(4,))
+    model.margin.fill_(draw(st.floats(0, 1)))
+    state = model.state_dict()
+    for name in draw(st.lists(st.sampled_from(sorted(state)), min_size=1, max_size=3)):
+        tensor = state[name].clone()
+        flat = tensor.view(-1)
+        for i in draw(st.lists(st.integers(0, flat.numel() - 1), min_size=1, max_size=3)):
+            flat[i] = torch.tensor(draw(values), dtype=torch.float64).to(flat.dtype)  # 1e300 in float32: inf
+        state[name] = tensor
+    config = model.config()
+    for key in draw(st.lists(st.sampled_from(["use_margin", "margin_calibration", "training_rows"]), max_size=2)):
+        config[key] = draw(trees | st.fixed_dictionaries(
+            {"margin": values, "n": st.integers(-2, 50), "nominal": values, "achieved": values}))
+    try:
+        text = json.dumps(config)
+    except (TypeError, ValueError):
+        text = json.dumps(model.config())
+    return {"format": "hocbf.residuals", "version": 1, "entries": [{"config": text, "state_dict": state}],
+            "extra": "{}"}
+
+
+@settings(FUZZ, max_examples=150)
+@given(tampered())
+def test_tampered_values_never_load_a_filter_that_is_off(tmp_path, payload):
+    """What loads has a finite margin >= 0, finite weights and scales > 0, and finite outputs; the rest is refused."""
+    path = tmp_path / "res.pt"
+    torch.save(payload, path)
+    try:
+        (model,) = load_residuals(path, [CBF])
+    except CheckpointError as exc:
+        assert str(path) in str(exc) and "residual 0" in str(exc)
+        event("refused")
+        return
+    event("loaded")
+    assert 0.0 <= float(model.margin) < float("inf")
+    assert all(bool(torch.isfinite(v).all()) for v in model.state_dict().values())
+    assert bool((model.in_std > 0).all()) and bool((model.out_scale > 0).all())
+    assert isinstance(model.use_margin, bool)
+    rem = model(torch.randn(5, 3, dtype=torch.float64), torch.zeros(5, dtype=torch.float64))
+    assert bool(torch.isfinite(rem.delta).all()) and bool(torch.isfinite(rem.sigma).all())

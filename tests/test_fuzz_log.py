@@ -165,3 +165,58 @@ def test_csv_text_with_the_log_columns_parses():
     text = "t,x0,x1,x2,u0\n0,1,2,0.5,0\n0.2,1.1,2,0.5,0.1\n"
     parsed = read_log(io.StringIO(text) and pd.read_csv(io.StringIO(text)), SYSTEM)
     assert parsed.x.shape == (2, 3) and parsed.run.tolist() == [0, 0]
+
+
+@settings(FUZZ, max_examples=60)
+@given(valid_logs(), st.sampled_from([0.5, 0.8, 0.9, 0.95, 0.99]), st.sampled_from(["trajectory", "row"]),
+       st.floats(0.05, 1.0), st.integers(0, 2**16))
+def test_margin_of_a_short_log_reports_what_it_rests_on(log, quantile, scope, near, seed):
+    """The margin's held-out n and achieved coverage are reported; too few scores warn, or raise by policy."""
+    import warnings
+
+    from hocbf import ConfigError
+    from hocbf.learning.margin import CoverageWarning, conformal_rank, margin_calibration
+
+    try:
+        buffer = log_buffer(read_log(log, SYSTEM), [CBF], TrainConfig())
+    except HocbfError:
+        event("too short to differentiate")
+        return
+    ids = buffer.trajectory_ids()
+    held = np.random.default_rng(seed).permutation(ids)[: max(1, len(ids) // 2)]
+    rows = buffer.rows(0, held)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        cal = margin_calibration(CBF, None, rows, quantile, near, scope)
+    assert 1 <= cal.n <= (len(rows["h"]) if scope == "row" else len(held)) and cal.rows <= len(rows["h"])
+    assert (cal.rank, cal.achieved) == conformal_rank(cal.n, quantile) and cal.nominal == quantile
+    assert cal.achieved == pytest.approx(cal.rank / (cal.n + 1)) and cal.margin >= 0
+    assert any(issubclass(w.category, CoverageWarning) for w in caught) == cal.short
+    event(f"short={cal.short}")
+    if cal.short:
+        with pytest.raises(ConfigError, match="too few"):
+            margin_calibration(CBF, None, rows, quantile, near, scope, policy="raise")
+
+
+@settings(FUZZ, max_examples=8)
+@given(valid_logs())
+def test_fit_log_on_a_tiny_log_records_its_rows_and_coverage(tmp_path, log):
+    """End to end: the checkpoint says how many rows trained the model and what the margin rests on."""
+    import warnings
+
+    from hocbf.learning import fit_log
+    from hocbf.learning.checkpoint import read_checkpoint
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            path = fit_log(log, SYSTEM, [CBF], config=TrainConfig(epochs=1, min_steps=1, hidden=(4,)),
+                           out=tmp_path / "res.pt")
+        except HocbfError as exc:
+            event(type(exc).__name__)
+            return
+    (entry,), extra = read_checkpoint(path)
+    cal, rows = entry["config"]["margin_calibration"], entry["config"]["training_rows"]
+    assert 1 <= rows < extra["rows"] and 1 <= cal["n"] <= extra["rows"] - rows
+    assert cal["achieved"] == pytest.approx(cal["rank"] / (cal["n"] + 1)) and cal["margin"] == extra["margins"][0]
+    event("fitted")
