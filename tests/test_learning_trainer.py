@@ -94,3 +94,9 @@ def test_config_errors_name_the_field():
         with pytest.raises(ConfigError, match=field):
             TrainConfig(**bad)
     assert TrainConfig(**TrainConfig(hidden=[64]).to_dict()) == TrainConfig(hidden=(64,))
+
+
+def test_margin_policy_is_checked():
+    with pytest.raises(ConfigError, match="TrainConfig.margin_policy must be one of \\('warn', 'raise'\\)"):
+        TrainConfig(margin_policy="ignore")
+    assert TrainConfig(margin_policy="raise").to_dict()["margin_policy"] == "raise"

@@ -79,9 +79,9 @@ def scores_needed(quantile: float) -> int:
     return n
 
 
-def constraint_value(cbf: HOCBF, jet: Jet, u: Tensor) -> Tensor:
-    """``ψ_r = a·u − b`` of ``cbf`` on ``jet`` at ``u: (B, m)``: ``(B,)``."""
-    a, b = cbf.constraint_from_jet(jet)
+def constraint_value(cbf: HOCBF, jet: Jet, u: Tensor, x: Tensor | None = None) -> Tensor:
+    """``ψ_r = a·u − b`` of ``cbf`` on ``jet`` at ``u: (B, m)``: ``(B,)`` (a NaN/inf names its state of ``x``)."""
+    a, b = cbf.constraint_from_jet(jet, x=x)
     return (a * u).sum(-1) - b
 
 
@@ -104,7 +104,7 @@ def constraint_errors(cbf: HOCBF, residual: ResidualModel | None, x: Tensor, t: 
         rem = residual(x, t)
         jet = jet.corrected(rem.delta, rem.sigma)
     measured = measured_jet(h, targets, u_lower, jet.gain)
-    return constraint_value(cbf, jet, u) - constraint_value(cbf, measured, u)
+    return constraint_value(cbf, jet, u, x) - constraint_value(cbf, measured, u, x)
 
 
 def conformal_quantile(scores: Tensor, quantile: float, policy: str = "warn", what: str = "margin") -> float:
