@@ -123,7 +123,7 @@ def test_wrong_type_names_key_and_file(tmp_path, old, new, key):
 @pytest.mark.parametrize("old, new, key", [
     ("dt = 0.2", "dt = -0.2", "integration.dt"),
     ("tolerance = 0.01", "tolerance = -1.0", "evaluation.tolerance"),
-    ("low = [-2.5, -2.5]", "low = [-1.0, -1.0, 0.0]", "sampler.high"),
+    ("low = [-2.5, -2.5]", "low = [-1.0, -1.0, 0.0]", "sampler.low"),  # the key the user changed (issue 13)
     ("tolerance = 0.01", 'tolerance = 0.01\nmethods = ["nominal", "magic"]', "evaluation.methods"),
 ])
 def test_bad_value_names_key_and_file(tmp_path, old, new, key):

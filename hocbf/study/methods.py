@@ -11,6 +11,7 @@ from ..controller import Controller
 from ..residual import Remainder, ResidualModel
 from ..system import System
 from .scene import Scene
+from .schema import METHOD_NAMES
 
 Policy = Callable[[Tensor, Tensor], Tensor]
 
@@ -93,3 +94,6 @@ METHODS: dict[str, Method] = {m.name: m for m in [
     Method("oracle", "the safety filter built on the real model", None,
            lambda scene, res: scene.oracle_filter),
 ]}
+
+if tuple(METHODS) != METHOD_NAMES:  # the study schema names the methods for editors and errors
+    raise ImportError(f"hocbf.study.schema.METHOD_NAMES {METHOD_NAMES} differs from METHODS {tuple(METHODS)}")

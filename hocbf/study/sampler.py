@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from ..errors import ConfigError
-from .config import SamplerSpec
+from .schema import SamplerSpec
 
 
 class Sampler(Protocol):
@@ -95,10 +95,9 @@ def make_sampler(spec: SamplerSpec, state_dim: int, goal: Sequence[float] | None
         check("fill", [spec.fill])
     check("include", spec.include)
     if spec.kind == "box":
-        if max(spec.position, default=-1) >= state_dim or (spec.heading is not None and spec.heading_index >= state_dim):
-            raise ConfigError(f"{source}: sampler.position/heading_index: entries must be < state_dim {state_dim}")
+        _check_box(spec, state_dim, source)
         try:
-            base: Sampler = BoxSampler(state_dim, spec.low, spec.high, spec.position, spec.heading,
+            base: Sampler = BoxSampler(state_dim, spec.low, spec.high, spec.positions, spec.heading,
                                        spec.heading_index, spec.heading_std, goal, spec.fill)
         except ConfigError as exc:
             raise ConfigError(f"{source}: sampler.heading: {exc}") from None
@@ -106,3 +105,20 @@ def make_sampler(spec: SamplerSpec, state_dim: int, goal: Sequence[float] | None
         check("state" if spec.kind == "fixed" else "states", spec.states)
         base = ListSampler(spec.states)
     return base, (WithIncluded(spec.include, base) if spec.include else base)
+
+
+def _check_box(spec: SamplerSpec, state_dim: int, source: str) -> None:
+    """The box's entries fit a ``state_dim``-state system; the error names the key the user wrote."""
+    given = spec.model_fields_set
+    if max(spec.positions) >= state_dim:
+        key = "position" if "position" in given else "low"
+        raise ConfigError(f"{source}: sampler.{key}: the box has entries {list(spec.positions)}"
+                          f"{'' if key == 'position' else ' (one per entry of low and high)'}, but the system has "
+                          f"{state_dim} states (entries 0..{state_dim - 1}); "
+                          + ("give position = [...] with the state entries of low and high"
+                             if key != "position" else "use entries < state_dim"))
+    if spec.heading is not None and spec.heading_index >= state_dim:
+        key = "heading_index" if "heading_index" in given else "heading"
+        raise ConfigError(f"{source}: sampler.{key}: the heading entry is {spec.heading_index}"
+                          f"{'' if key == 'heading_index' else ' (heading_index, default 2)'}, but the system has "
+                          f"{state_dim} states; set heading_index < {state_dim}, or remove heading")

@@ -15,8 +15,9 @@ from ..qp import QPBackend
 from ..registry import lookup, make_barrier, make_controller, make_solver, make_system
 from ..safety_filter import SafetyFilter
 from ..system import System
-from .config import BarrierSpec, Cell, StudyConfig
+from .config import PLUGIN_HINT, Cell, StudyConfig
 from .sampler import Sampler, make_sampler
+from .schema import BarrierSpec
 
 
 @dataclass
@@ -57,8 +58,8 @@ def build_system(config: StudyConfig) -> System:
     """The nominal system of the study."""
     spec = config.system
     kwargs: dict[str, Any] = dict(spec.params)
-    if spec.control_bounds != "default":
-        kwargs["control_bounds"] = spec.control_bounds
+    if spec.control_bounds is not None:  # absent: the plugin's default box
+        kwargs["control_bounds"] = None if spec.control_bounds == "none" else spec.control_bounds
     return _guard(config.source, "system", lambda: make_system(spec.name, **kwargs))
 
 
@@ -79,10 +80,24 @@ def build_scene(config: StudyConfig, cell: Cell) -> Scene:
     controller = _guard(src, "controller", lambda: _controller(config, nominal))
     solver = _guard(src, "solver", lambda: make_solver(config.solver.name, policy=config.solver.policy,
                                                        **config.solver.params))
-    goal = None if config.goal is None else BoxGoal(config.goal.center, config.goal.half_width, config.goal.position)
+    goal = _goal(config, nominal)
     train_sampler, eval_sampler = make_sampler(config.sampler, nominal.state_dim,
                                                None if config.goal is None else config.goal.center, src)
     return Scene(config, cell, nominal, real, barriers, cbfs, controller, goal, train_sampler, eval_sampler, solver)
+
+
+def _goal(config: StudyConfig, system: System) -> BoxGoal | None:
+    """The goal box on ``system``'s state, or ``None`` for a study without ``[goal]``."""
+    spec = config.goal
+    if spec is None:
+        return None
+    bad = [i for i in spec.position if i >= system.state_dim]
+    if bad:
+        key = ["goal", "position" if "position" in spec.model_fields_set else "center"]
+        raise config.error(key, f"the goal compares state entries {list(spec.position)}, but system "
+                                f"{config.system.name!r} has {system.state_dim} states (entries 0.."
+                                f"{system.state_dim - 1}); set goal.position")
+    return BoxGoal(spec.center, spec.half_width, spec.position)
 
 
 def _controller(config: StudyConfig, system: System) -> Controller:
@@ -110,6 +125,7 @@ def _guard(source: str, where: str, build):
     try:
         return build()
     except ConfigError as exc:
-        raise ConfigError(f"{source}: {where}: {exc}") from exc
+        hint = PLUGIN_HINT if "plugin named" in str(exc) else ""
+        raise ConfigError(f"{source}: {where}: {exc}{hint}") from exc
     except HocbfError as exc:
         raise ConfigError(f"{source}: {where}: {type(exc).__name__}: {exc}") from exc

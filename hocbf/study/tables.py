@@ -1,55 +1,18 @@
-"""Typed reading of one TOML table: every key checked, every error naming the key path and the file."""
+"""Study-file errors from the schema's: the key path the user wrote, its line in the file, "did you mean"."""
 from __future__ import annotations
 
 import difflib
-from collections.abc import Callable, Mapping
+import re
+import typing
+from collections.abc import Sequence
 from typing import Any
 
+from pydantic import BaseModel, ValidationError
+
 from ..errors import ConfigError
+from .schema import StudyFile, type_name
 
-_REQUIRED = object()
-
-#: what each kind of value is called in an error message
-KINDS = {
-    "number": "a number", "int": "an integer", "str": "a string", "bool": "true or false",
-    "numbers": "a list of numbers", "ints": "a list of integers", "matrix": "a list of lists of numbers",
-    "strs": "a list of strings", "table": "a table", "tables": "an array of tables",
-}
-
-
-def _is_number(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool)
-
-
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
-
-
-def convert(value: Any, kind: str) -> Any:
-    """``value`` as ``kind`` (numbers become floats, lists tuples), or ``None`` if it is not one."""
-    if kind == "number":
-        return float(value) if _is_number(value) else None
-    if kind == "int":
-        return int(value) if _is_int(value) else None
-    if kind == "str":
-        return value if isinstance(value, str) else None
-    if kind == "bool":
-        return value if isinstance(value, bool) else None
-    if kind in ("numbers", "ints", "strs"):
-        test = {"numbers": _is_number, "ints": _is_int, "strs": lambda v: isinstance(v, str)}[kind]
-        if not isinstance(value, list) or not all(test(v) for v in value):
-            return None
-        return tuple(float(v) if kind == "numbers" else v for v in value)
-    if kind == "matrix":
-        if not isinstance(value, list) or not all(isinstance(row, list) and all(_is_number(v) for v in row)
-                                                  for row in value):
-            return None
-        return tuple(tuple(float(v) for v in row) for row in value)
-    if kind == "table":
-        return dict(value) if isinstance(value, dict) else None
-    if kind == "tables":
-        return list(value) if isinstance(value, list) and all(isinstance(v, dict) for v in value) else None
-    raise ValueError(f"unknown kind {kind!r}")
+Loc = tuple[str | int, ...]
 
 
 def describe(value: Any) -> str:
@@ -58,85 +21,147 @@ def describe(value: Any) -> str:
     return f"{value!r} ({names.get(type(value), type(value).__name__)})"
 
 
-class Table:
-    """One TOML table at key path ``where`` of file ``source``; `take` each key, then `finish`.
-
-    A key's kind is one of `KINDS` or a tuple of them (the first that fits wins).
-    """
-
-    def __init__(self, data: Mapping[str, Any], where: str, source: str) -> None:
-        self.data, self.where, self.source = dict(data), where, source
-        self.known: list[str] = []
-
-    def path(self, key: str) -> str:
-        """The dotted key path of ``key`` in this table."""
-        return f"{self.where}.{key}" if self.where else key
-
-    def error(self, key: str | None, problem: str) -> ConfigError:
-        """A `ConfigError` naming the file and the key path."""
-        where = self.path(key) if key is not None else (self.where or "the top level")
-        return ConfigError(f"{self.source}: {where}: {problem}")
-
-    def has(self, key: str) -> bool:
-        return key in self.data
-
-    def take(self, key: str, kind: str | tuple[str, ...], default: Any = _REQUIRED,
-             check: Callable[[Any], str | None] | None = None) -> Any:
-        """The value of ``key`` as ``kind``; ``check(value)`` returns a problem or ``None``."""
-        self.known.append(key)
-        if key not in self.data:
-            if default is _REQUIRED:
-                raise self.error(key, f"missing; it must be {_kind_names(kind)}")
-            return default
-        raw = self.data[key]
-        kinds = (kind,) if isinstance(kind, str) else kind
-        for k in kinds:
-            value = convert(raw, k)
-            if value is not None:
-                break
-        else:
-            raise self.error(key, f"must be {_kind_names(kind)}, got {describe(raw)}")
-        if check is not None:
-            problem = check(value)
-            if problem:
-                raise self.error(key, f"{problem}, got {raw!r}")
-        return value
-
-    def table(self, key: str, required: bool = False) -> Table | None:
-        """The sub-table ``key`` (``None`` if absent and not required)."""
-        value = self.take(key, "table", _REQUIRED if required else None)
-        return None if value is None else Table(value, self.path(key), self.source)
-
-    def tables(self, key: str, required: bool = False) -> list[Table]:
-        """The array of tables ``key`` (``[[key]]``)."""
-        values = self.take(key, "tables", _REQUIRED if required else [])
-        return [Table(v, f"{self.path(key)}[{i}]", self.source) for i, v in enumerate(values)]
-
-    def finish(self) -> None:
-        """Refuse any key that no `take` asked for, suggesting the near names."""
-        for key in self.data:
-            if key not in self.known:
-                near = difflib.get_close_matches(key, self.known, n=1)
-                hint = f" (did you mean {near[0]!r}?)" if near else ""
-                where = f"[{self.where}]" if self.where else "the top level"
-                raise self.error(key, f"unknown key{hint}; {where} takes {', '.join(sorted(set(self.known)))}")
+def _models(annotation: Any) -> list[type[BaseModel]]:
+    """The model types inside ``annotation`` (``Model | None``, ``tuple[Model, ...]``)."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return [annotation]
+    return [m for a in typing.get_args(annotation) for m in _models(a)]
 
 
-def _kind_names(kind: str | tuple[str, ...]) -> str:
-    kinds = (kind,) if isinstance(kind, str) else kind
-    return " or ".join(KINDS[k] for k in kinds)
+def _is_dict(annotation: Any) -> bool:
+    if typing.get_origin(annotation) is dict:
+        return True
+    return any(_is_dict(a) for a in typing.get_args(annotation))
 
 
-def positive(value: Any) -> str | None:
-    """A `Table.take` check: ``value > 0``."""
-    return None if value > 0 else "must be > 0"
+def resolve(loc: Loc, raw: Any) -> tuple[list[str | int], Any, type[BaseModel], Any, bool]:
+    """Walk a pydantic error location: the key path the user wrote, the field's annotation (``None`` for an
+    unknown key), the model holding it, the value there, and whether the path reached the field."""
+    model: type[BaseModel] = StudyFile
+    path: list[str | int] = []
+    value: Any = raw
+    annotation: Any = model
+    parts = list(loc)
+    while parts:
+        part = parts.pop(0)
+        fields = model.model_fields
+        key = next((k for k, f in fields.items() if part in (k, f.alias)), None)
+        if key is None:
+            if isinstance(part, str) and (part in (value or {}) if isinstance(value, dict) else False):
+                path.append(part)  # an unknown key, or an extra (a sweep cell's parameter)
+                extra = typing.get_type_hints(model).get("__pydantic_extra__")
+                return path, (typing.get_args(extra)[1] if extra else None), model, value.get(part), True
+            continue  # a union member's tag: not a key
+        path.append(part)
+        annotation = fields[key].annotation
+        value = value.get(part) if isinstance(value, dict) else None
+        inner = _models(annotation)
+        if _is_dict(annotation) and parts and isinstance(parts[0], str) and isinstance(value, dict) \
+                and parts[0] in value:
+            path.append(parts[0])  # a parameter of a params table
+            args = [a for a in typing.get_args(annotation) if typing.get_origin(a) is dict] or [annotation]
+            return path, typing.get_args(args[0])[1], model, value.get(parts[0]), True
+        if not inner:
+            return path, annotation, model, value, True
+        while parts and not isinstance(parts[0], int) and parts[0] not in inner[0].model_fields \
+                and not (isinstance(value, dict) and parts[0] in value):
+            parts.pop(0)  # union tags before the table
+        if parts and isinstance(parts[0], int) and isinstance(value, list):
+            index = parts.pop(0)
+            path.append(index)
+            value = value[index] if index < len(value) else None
+        model = inner[0]
+    return path, annotation, model, value, False
 
 
-def non_negative(value: Any) -> str | None:
-    """A `Table.take` check: ``value >= 0``."""
-    return None if value >= 0 else "must be >= 0"
+def key_path(path: Sequence[str | int]) -> str:
+    """``["barriers", 0, "K"]`` → ``barriers[0].K``."""
+    out = ""
+    for part in path:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else part)
+    return out
 
 
-def length(n: int) -> Callable[[Any], str | None]:
-    """A `Table.take` check: a list of ``n`` entries."""
-    return lambda value: None if len(value) == n else f"must have {n} entries"
+def locate(text: str | None, path: Sequence[str | int]) -> int | None:
+    """The 1-based line of key ``path`` in TOML ``text`` (its table's header if the key is not written)."""
+    if not text:
+        return None
+    keys: list[tuple[str, int | None]] = []  # (name, index in its array of tables)
+    for part in path:
+        if isinstance(part, int) and keys:
+            keys[-1] = (keys[-1][0], part)
+        elif isinstance(part, str):
+            keys.append((part, None))
+    names = [k for k, _ in keys]
+    header = re.compile(r"^\s*(\[\[?)\s*([^\]]+?)\s*\]")
+    counts: dict[str, int] = {}
+    best, depth, inside = None, 0, True
+    for number, line in enumerate(text.splitlines(), 1):
+        m = header.match(line)
+        if m:
+            name, array = m.group(2).replace(" ", ""), m.group(1) == "[["
+            counts = {k: v for k, v in counts.items() if not k.startswith(name + ".")}
+            counts[name] = counts.get(name, -1) + 1
+            parts = name.split(".")
+            match = names[:len(parts)] == parts and (not array or keys[len(parts) - 1][1] in (None, counts[name]))
+            inside = match and len(parts) >= depth
+            if inside:
+                best, depth = number, len(parts)
+            continue
+        rest = names[depth:]
+        if inside and rest and re.match(rf"^\s*{re.escape(rest[0])}\s*=", line):
+            return number
+    return best
+
+
+def problem(error: dict[str, Any], raw: Any) -> tuple[list[str | int], str]:
+    """The key path and the message of one pydantic error."""
+    path, annotation, model, value, reached = resolve(error["loc"], raw)
+    kind, ctx = error["type"], error.get("ctx") or {}
+    if kind == "value_error":
+        message = str(ctx.get("error", error["msg"]))
+        m = re.match(r"^@([\w.]+): (.*)$", message, re.S)
+        if m:
+            for part in m.group(1).split("."):
+                path.append(part)
+            message = m.group(2)
+        return path, message
+    if kind == "extra_forbidden":
+        key = path[-1] if path else error["loc"][-1]
+        known = [k for k, f in model.model_fields.items() if not (f.alias or "").startswith("__")]
+        near = difflib.get_close_matches(str(key), known, n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        where = f"[{key_path(path[:-1])}]" if path[:-1] else "the top level"
+        return path, f"unknown key{hint}; {where} takes {', '.join(known)}"
+    if kind == "missing":
+        return path, f"missing; it must be {type_name(annotation)}"
+    got = f", got {describe(value)}" if reached else ""
+    if kind == "finite_number":
+        return path, f"must be finite, got {error.get('input')!r}"
+    bounds = {"greater_than": "> {gt}", "greater_than_equal": ">= {ge}", "less_than": "< {lt}",
+              "less_than_equal": "<= {le}"}
+    if kind in bounds:
+        return path, f"must be {bounds[kind].format(**ctx)}{got}"
+    if kind in ("too_short", "too_long") and isinstance(value, (list, dict)):
+        return path, f"must have at least {ctx.get('min_length', 1)} entries{got}" if kind == "too_short" \
+            else f"must have at most {ctx.get('max_length')} entries{got}"
+    return path, f"must be {type_name(annotation)}{got}"
+
+
+def misspelt(errors: list[dict[str, Any]], raw: Any) -> list[dict[str, Any]]:
+    """The errors in the order a user fixes them: unknown keys (the key the user wrote) first."""
+    return sorted(errors, key=lambda e: e["type"] != "extra_forbidden")
+
+
+def config_error(exc: ValidationError, raw: Any, source: str, text: str | None, note: str = "") -> ConfigError:
+    """The first problem of ``exc`` as a `ConfigError` naming ``source``, the line and the key path."""
+    errors = misspelt(exc.errors(include_url=False), raw)
+    path, message = problem(errors[0], raw)
+    return located(source, text, path, message, note)
+
+
+def located(source: str, text: str | None, path: Sequence[str | int], message: str, note: str = "") -> ConfigError:
+    """A `ConfigError` ``FILE:LINE NOTE: key.path: message``."""
+    line = locate(text, path)
+    where = f"{source}:{line}" if line is not None else source
+    return ConfigError(f"{where}{note}: {key_path(path) or 'the top level'}: {message}")
