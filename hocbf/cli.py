@@ -13,7 +13,10 @@ def _run(args: argparse.Namespace) -> int:
     from .study import Study, format_table
     from .study.executors import make_executor, with_flags
 
-    study = Study.from_file(args.study, quick=args.quick)
+    from .study.config import load_study
+
+    study = Study(load_study(args.study, quick=args.quick, imports=args.imports))  # worker processes re-import
+    study.check()
     spec = with_flags(study.config.executor, args.executor, workers=args.workers, address=args.address,
                       cpus_per_task=args.ray_cpus_per_task, gpus_per_task=args.ray_gpus_per_task)
     executor = make_executor(spec)
@@ -74,6 +77,15 @@ def _fit(args: argparse.Namespace) -> int:
     return 0
 
 
+def _schema(args: argparse.Namespace) -> int:
+    import json
+
+    from .study.schema import json_schema, reference_markdown
+
+    print(reference_markdown().rstrip("\n") if args.markdown else json.dumps(json_schema(), indent=2))
+    return 0
+
+
 def parser() -> argparse.ArgumentParser:
     """The argument parser of ``hocbf``."""
     p = argparse.ArgumentParser(prog="hocbf", description=__doc__)
@@ -96,7 +108,13 @@ def parser() -> argparse.ArgumentParser:
                      help="ray: GPUs each cell's task holds, fractions share one (default 0)")
     run.add_argument("--quick", action="store_true", help="a small smoke version of the study (seconds)")
     run.add_argument("--no-progress", action="store_true", help="no progress bars")
+    run.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
+                     help="import MODULE first (repeatable): a module, or MODULE.py here, that calls hocbf.register")
     run.set_defaults(func=_run)
+
+    schema = sub.add_parser("schema", help="the JSON Schema of study files (for taplo / Even Better TOML)")
+    schema.add_argument("--markdown", action="store_true", help="the reference table of docs/studies.md instead")
+    schema.set_defaults(func=_schema)
 
     plug = sub.add_parser("plugins", help="every registered plugin per group, with where it comes from")
     plug.set_defaults(func=_plugins)

@@ -90,6 +90,7 @@ class StudyConfig:
     axes: tuple[str, ...]
     plot: PlotSpec
     executor: ExecutorSpec = field(default_factory=ExecutorSpec)
+    #: modules that register plugins: names, or absolute paths of files (imported again in worker processes)
     imports: tuple[str, ...] = ()
     text: str | None = field(default=None, repr=False, compare=False)
 
@@ -193,7 +194,7 @@ def import_modules(names: Sequence[str], folder: str | Path | None, source: str 
     """Import each module of ``names`` (a file ``NAME.py`` in ``folder`` first, else an importable module),
     so that its `hocbf.register` calls run before the plugins are looked up."""
     for name in names:
-        file = Path(folder or ".") / (name if name.endswith(".py") else f"{name.replace('.', '/')}.py")
+        file = _file(name, folder)
         try:
             if file.is_file():
                 module = file.stem
@@ -213,11 +214,22 @@ def import_modules(names: Sequence[str], folder: str | Path | None, source: str 
             raise ConfigError(f"{source}: {key}: importing {name!r} failed: {type(exc).__name__}: {exc}") from exc
 
 
+def _file(name: str, folder: str | Path | None) -> Path:
+    """Where module ``name`` would be as a file in ``folder`` (``my_plugins`` → ``folder/my_plugins.py``)."""
+    return Path(folder or ".") / (name if name.endswith(".py") else f"{name.replace('.', '/')}.py")
+
+
+def _resolve(names: Sequence[str], folder: str | Path | None) -> list[str]:
+    """``names`` with those that are files in ``folder`` as absolute paths (what a worker process imports)."""
+    return [str(_file(n, folder).resolve()) if _file(n, folder).is_file() else n for n in names]
+
+
 def _parse(raw: dict[str, Any], source: str, text: str | None, note: str, imports: Sequence[str],
            folder: str | Path | None, quick: bool = False) -> StudyConfig:
     file = validate(raw, source, text, note)
     if not quick and file.quick is not None:  # check [quick]'s tables now, not only under --quick
         validate(apply_quick(raw, source, text), source, text, " (with its --quick overrides)")
+    found = [*_resolve(imports, Path.cwd()), *_resolve(file.study.imports, folder)]
     import_modules(imports, Path.cwd(), source, "--import")
     import_modules(file.study.imports, folder, source)
     train = _train(file.train, source, text)
@@ -231,7 +243,7 @@ def _parse(raw: dict[str, Any], source: str, text: str | None, note: str, import
                        controller=file.controller, goal=file.goal, sampler=file.sampler,
                        integration=file.integration, solver=file.solver, train=train, evaluation=file.evaluation,
                        scenarios=scenarios, cells=cells, axes=axes, plot=file.plot, executor=executor,
-                       imports=tuple(imports) + file.study.imports, text=text)
+                       imports=tuple(found), text=text)
 
 
 def _train(table: dict[str, Any], source: str, text: str | None) -> dict[str, Any]:

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import inspect
+import os
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
@@ -15,7 +16,7 @@ from ..qp import QPBackend
 from ..registry import lookup, make_barrier, make_controller, make_solver, make_system
 from ..safety_filter import SafetyFilter
 from ..system import System
-from .config import PLUGIN_HINT, Cell, StudyConfig
+from .config import PLUGIN_HINT, Cell, StudyConfig, import_modules
 from .sampler import Sampler, make_sampler
 from .schema import BarrierSpec
 
@@ -55,7 +56,8 @@ class Scene:
 
 
 def build_system(config: StudyConfig) -> System:
-    """The nominal system of the study."""
+    """The nominal system of the study (its ``imports`` imported first: a worker process registers them too)."""
+    import_modules(config.imports, None, config.source)
     spec = config.system
     kwargs: dict[str, Any] = dict(spec.params)
     if spec.control_bounds is not None:  # absent: the plugin's default box
@@ -75,6 +77,11 @@ def build_scene(config: StudyConfig, cell: Cell) -> Scene:
     nominal = build_system(config)
     real = _guard(src, f"sweep (cell {cell.name!r})", lambda: nominal.with_params(**cell.params))
     barriers = build_barriers(config, cell)
+    starts = config.evaluation.starts + len(config.sampler.include)
+    width = nominal.state_dim + nominal.control_dim + len(barriers) + 2  # x, u, h, t, flags per step
+    refuse_huge(config, starts * (config.integration.steps + 1) * width * 8 * ROLLOUT_COPIES,
+                {"evaluation.starts": starts, "integration.steps": config.integration.steps},
+                "the evaluation rollouts of one method")
     cbfs = [_hocbf(spec, bar, nominal, src, spec.where)
             for spec, bar in zip(config.barriers_of(cell), barriers)]
     controller = _guard(src, "controller", lambda: _controller(config, nominal))
@@ -84,6 +91,28 @@ def build_scene(config: StudyConfig, cell: Cell) -> Scene:
     train_sampler, eval_sampler = make_sampler(config.sampler, nominal.state_dim,
                                                None if config.goal is None else config.goal.center, src)
     return Scene(config, cell, nominal, real, barriers, cbfs, controller, goal, train_sampler, eval_sampler, solver)
+
+
+#: float64 copies of a rollout alive at once (the trajectory, RK4 stages, the float32 arrays saved)
+ROLLOUT_COPIES = 4
+
+
+def physical_memory() -> int:
+    """This machine's memory in bytes (``2**62`` where the OS does not say)."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (ValueError, OSError, AttributeError):
+        return 2 ** 62
+
+
+def refuse_huge(config: StudyConfig, need: float, keys: dict[str, float], what: str) -> None:
+    """A `ConfigError` naming ``keys`` (``"table.key": value``, the largest blamed) when ``what`` would need more
+    than this machine's memory."""
+    have = physical_memory()
+    if need > have:
+        names = " x ".join(keys)
+        raise config.error(max(keys, key=keys.get).split("."), f"{what} would need about {need / 2**30:.3g} GiB ({names}), more than this "
+                                    f"machine's {have / 2**30:.3g} GiB; lower {names}")
 
 
 def _goal(config: StudyConfig, system: System) -> BoxGoal | None:

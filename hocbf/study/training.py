@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import math
+import re
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -10,7 +12,7 @@ from typing import Any
 from ..errors import ConfigError
 from ..residual import ResidualModel
 from .methods import Training
-from .scene import Scene
+from .scene import Scene, refuse_huge
 
 
 #: Lightning strategies whose ranks start as new processes of this one (the others re-run the command line)
@@ -48,8 +50,59 @@ def train_config(scene: Scene, training: Training) -> Any:
         train_cfg = TrainConfig(**settings)
     except ConfigError as exc:
         raise ConfigError(f"{config.source}: [train]: {exc}") from exc
+    _check_devices(train_cfg, config)
+    _check_memory(train_cfg, scene)
     _check_launch(train_cfg, config.source)
     return train_cfg
+
+
+#: Lightning's accelerator names (whether this machine has one is not checked: a Ray cluster's nodes may)
+ACCELERATORS = ("cpu", "gpu", "cuda", "mps", "tpu", "hpu", "auto")
+
+
+def _check_memory(cfg: Any, scene: Scene) -> None:
+    """Refuse a ``[train]`` whose buffer or network would not fit this machine's memory (before allocating)."""
+    n, m, r = scene.nominal.state_dim, scene.nominal.control_dim, max(c.relative_degree for c in scene.cbfs)
+    rows = min(cfg.trajectories * cfg.steps, cfg.capacity)
+    refuse_huge(scene.config, rows * (2 * n + m + 2 * r + 4) * 8 * len(scene.cbfs),
+                {"train.trajectories": cfg.trajectories,
+                 ("train.steps" if "steps" in scene.config.train else "integration.steps"): cfg.steps},
+                "the training buffer")
+    widths = [n + 1, *cfg.hidden, (m + 1) * r]
+    weights = sum(a * b + b for a, b in zip(widths, widths[1:]))
+    refuse_huge(scene.config, 4 * (4 * weights + 3 * cfg.batch_size * sum(widths)) * len(scene.cbfs),
+                {"train.hidden": 1}, "the residual networks (weights, gradients, Adam state, a batch)")
+
+
+def _strategies() -> list[str]:
+    """The strategy names Lightning knows (``"auto"`` and its registry)."""
+    try:
+        from lightning.pytorch.strategies import StrategyRegistry
+    except ImportError:
+        return []
+    return ["auto", *StrategyRegistry.available_strategies()]
+
+
+def _check_devices(cfg: Any, config: Any) -> None:
+    """``accelerator``, ``devices`` and ``strategy`` of ``[train]`` checked now, not when training starts."""
+    accelerator, devices, strategy = (getattr(cfg, k, d) for k, d in
+                                      (("accelerator", "cpu"), ("devices", 1), ("strategy", "auto")))
+    if accelerator not in ACCELERATORS:
+        near = difflib.get_close_matches(str(accelerator), ACCELERATORS, n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        raise config.error(["train", "accelerator"], f"unknown accelerator {accelerator!r}{hint}; Lightning's "
+                                                     f"accelerators: {', '.join(ACCELERATORS)}")
+    ok = (isinstance(devices, int) and (devices >= 1 or devices == -1)) or (
+        isinstance(devices, str) and (devices == "auto" or re.fullmatch(r"\s*(-1|\d+(\s*,\s*\d+)*\s*,?)\s*", devices)))
+    if not ok:
+        raise config.error(["train", "devices"], f'must be an integer >= 1, -1 (all), "auto" or a list such as '
+                                                 f'"0,1", got {devices!r}')
+    known = _strategies()
+    if known and strategy not in known:
+        near = difflib.get_close_matches(strategy, known, n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        raise config.error(["train", "strategy"], f"unknown Lightning strategy {strategy!r}{hint}; the strategies: "
+                                                  f"{', '.join(known)}")
 
 
 def _check_launch(cfg: Any, source: str) -> None:
