@@ -234,3 +234,45 @@ def test_a_study_that_loads_round_trips_through_toml(tmp_path, raw):
         load_study(path)
     except HocbfError as exc:
         assert str(path) in str(exc)
+
+
+
+def _at(node, path):
+    for key in path:
+        node = node[key]
+    return node
+
+
+#: every float leaf of the two bases (system parameters, bounds, gains, starts, plugin params ...)
+FLOAT_LEAVES = [(which, p) for which, base in enumerate(BASES) for p in ALL_PATHS[which]
+                if isinstance(_at(base, p), float)]
+#: arrays of tables: their index is part of the key path (``barriers[1]``); other indices are inside a value
+TABLE_ARRAYS = ("barriers", "cells", "scenarios")
+
+
+def _blamed(path) -> str:
+    """The key path an error must name for a bad value at ``path``: up to the value, table indices kept."""
+    out = ""
+    for i, part in enumerate(path):
+        if isinstance(part, int):
+            if path[i - 1] not in TABLE_ARRAYS:
+                break
+            out += f"[{part}]"
+        else:
+            out += f".{part}" if out else part
+    return out
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf], ids=["nan", "inf", "-inf"])
+def test_every_non_finite_float_is_refused_naming_its_key(bad):
+    """Issue 14 item 8: a NaN or infinity anywhere a number goes is a ConfigError that names where it is."""
+    assert len(FLOAT_LEAVES) > 40
+    for which, path in FLOAT_LEAVES:
+        raw = copy.deepcopy(BASES[which])
+        _at(raw, path[:-1])[path[-1]] = bad
+        with pytest.raises(HocbfError) as info:
+            Study(parse_study(raw, "nonfinite.toml", quick=path[0] == "quick")).check()
+        message = str(info.value)
+        assert "finite" in message, (path, message)
+        if path[0] != "quick":  # a [quick] value is blamed where it lands (integration.dt, ...) under --quick
+            assert f" {_blamed(path)}: must be finite" in message, (path, message)

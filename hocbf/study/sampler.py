@@ -102,8 +102,8 @@ def make_sampler(spec: SamplerSpec, state_dim: int, goal: Sequence[float] | None
         except ConfigError as exc:
             raise ConfigError(f"{source}: sampler.heading: {exc}") from None
     else:
-        check("state" if spec.kind == "fixed" else "states", spec.states)
-        base = ListSampler(spec.states)
+        check("state" if spec.kind == "fixed" else "states", spec.listed)
+        base = ListSampler(spec.listed)
     return base, (WithIncluded(spec.include, base) if spec.include else base)
 
 

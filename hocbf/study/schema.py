@@ -173,6 +173,8 @@ class SamplerSpec(Table):
                                      f'"{kind}"); kind = "{self.kind}" takes {", ".join(SAMPLER_KEYS[self.kind])}')
         if self.kind == "box":
             self._box(given)
+            if self.position is None:  # resolved for the readers; model_fields_set still says it was not written
+                object.__setattr__(self, "position", tuple(range(len(self.low))))
         elif self.kind == "fixed" and self.state is None:
             raise ValueError("@state: missing; it must be a list of numbers")
         elif self.kind == "list":
@@ -205,6 +207,11 @@ class SamplerSpec(Table):
             key = "heading_index" if "heading_index" in given else "heading"
             raise ValueError(f"@{key}: the heading entry {self.heading_index} is also a position entry "
                              f"{list(self.positions)}; set heading_index to another state entry")
+
+    @property
+    def listed(self) -> tuple[tuple[float, ...], ...]:
+        """The given starts: ``(state,)`` for ``fixed``, ``states`` for ``list``."""
+        return (self.state,) if self.kind == "fixed" and self.state is not None else self.states
 
     @property
     def positions(self) -> tuple[int, ...]:

@@ -148,15 +148,17 @@ def problem(error: dict[str, Any], raw: Any) -> tuple[list[str | int], str]:
     return path, f"must be {type_name(annotation)}{got}"
 
 
-def misspelt(errors: list[dict[str, Any]], raw: Any) -> list[dict[str, Any]]:
-    """The errors in the order a user fixes them: unknown keys (the key the user wrote) first."""
-    return sorted(errors, key=lambda e: e["type"] != "extra_forbidden")
+#: of several errors at one key (a union's members), the one that says most
+SPECIFIC = {"finite_number": 0, "value_error": 1, "greater_than": 2, "greater_than_equal": 2, "literal_error": 3}
 
 
 def config_error(exc: ValidationError, raw: Any, source: str, text: str | None, note: str = "") -> ConfigError:
-    """The first problem of ``exc`` as a `ConfigError` naming ``source``, the line and the key path."""
-    errors = misspelt(exc.errors(include_url=False), raw)
-    path, message = problem(errors[0], raw)
+    """The first problem of ``exc`` as a `ConfigError` naming ``source``, the line and the key path; unknown keys
+    (the key the user wrote, misspelt) come first, so a misspelt required key is not reported as missing."""
+    errors = sorted(exc.errors(include_url=False), key=lambda e: e["type"] != "extra_forbidden")
+    first = resolve(errors[0]["loc"], raw)[0]
+    same = [e for e in errors if resolve(e["loc"], raw)[0] == first]
+    path, message = problem(min(same, key=lambda e: SPECIFIC.get(e["type"], 9)), raw)
     return located(source, text, path, message, note)
 
 
