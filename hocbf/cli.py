@@ -10,10 +10,8 @@ from .errors import ConfigError, HocbfError
 
 
 def _run(args: argparse.Namespace) -> int:
-    from .study import Study, format_table
+    from .study import Study, format_table, load_study
     from .study.executors import make_executor, with_flags
-
-    from .study.config import load_study
 
     study = Study(load_study(args.study, quick=args.quick, imports=args.imports))  # worker processes re-import
     study.check()
