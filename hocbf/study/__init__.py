@@ -8,5 +8,5 @@ from .runner import Study, run_cell
 from .sampler import BoxSampler, ListSampler, make_sampler
 from .schema import StudyFile, json_schema
 
-__all__ = ["BoxSampler", "Cell", "ListSampler", "METHODS", "Method", "Study", "StudyConfig", "StudyFile", "format_table",
-           "json_schema", "load_study", "make_sampler", "parse_study", "read_results", "reproducible", "run_cell"]
+__all__ = ["BoxSampler", "Cell", "ListSampler", "METHODS", "Method", "Study", "StudyConfig", "StudyFile",
+           "format_table", "json_schema", "load_study", "make_sampler", "parse_study", "read_results", "reproducible", "run_cell"]

@@ -24,8 +24,8 @@ from pydantic import ValidationError
 
 from ..errors import ConfigError
 from .annotations import annotation_name, field_types, fits
-from .schema import (EXECUTORS, BarrierSpec, EvaluationSpec, ExecutorSpec, GoalSpec, IntegrationSpec, PlotSpec, PluginSpec, SamplerSpec,
-                     SolverSpec, StudyFile, SweepSpec, SystemSpec)
+from .schema import (BarrierSpec, EvaluationSpec, ExecutorSpec, GoalSpec, IntegrationSpec, PlotSpec, PluginSpec,
+                     SamplerSpec, SolverSpec, StudyFile, SweepSpec, SystemSpec)
 from .tables import config_error, located
 
 __all__ = ["BarrierSpec", "Cell", "EvaluationSpec", "ExecutorSpec", "GoalSpec", "IntegrationSpec", "PlotSpec",
@@ -116,8 +116,6 @@ class StudyConfig:
         raw = {k: v for k, v in self.raw.items() if k not in RUN_TABLES}
         text = json.dumps({"raw": raw, "quick": self.quick}, sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
 
 
 def load_study(path: str | Path, quick: bool = False, imports: Sequence[str] = ()) -> StudyConfig:

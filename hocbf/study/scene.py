@@ -111,8 +111,9 @@ def refuse_huge(config: StudyConfig, need: float, keys: dict[str, float], what: 
     have = physical_memory()
     if need > have:
         names = " x ".join(keys)
-        raise config.error(max(keys, key=keys.get).split("."), f"{what} would need about {need / 2**30:.3g} GiB ({names}), more than this "
-                                    f"machine's {have / 2**30:.3g} GiB; lower {names}")
+        raise config.error(max(keys, key=keys.get).split("."), f"{what} would need about {need / 2**30:.3g} GiB "
+                                                               f"({names}), more than this machine's "
+                                                               f"{have / 2**30:.3g} GiB; lower {names}")
 
 
 def _goal(config: StudyConfig, system: System) -> BoxGoal | None:
