@@ -375,3 +375,14 @@ def test_no_import_cycle_in_study():
 
     for node in graph:
         visit(node, [])
+
+
+@pytest.mark.parametrize("old, new, header", [
+    ('name = "circle"', 'name = "cirle"', "[[barriers]]"),
+    ("radius = 1.5", "radius = -1.5", "[[barriers]]"),
+    ('params = { goal = [2.5, 2.5] }', 'params = { goal = [2.5, 2.5], gain = 2 }', "[controller]"),
+])
+def test_plugin_errors_give_the_line_of_their_table(tmp_path, old, new, header):
+    text = BASE.replace(old, new, 1)
+    message = error_of(tmp_path, text)
+    assert f"study.toml:{line_of(text, header)}: " in message, message

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import inspect
 import os
+import re
 from dataclasses import dataclass
 from functools import cached_property
 from typing import Any
@@ -19,6 +20,7 @@ from ..system import System
 from .config import PLUGIN_HINT, Cell, StudyConfig, import_modules
 from .sampler import Sampler, make_sampler
 from .schema import BarrierSpec
+from .tables import at
 
 
 @dataclass
@@ -46,7 +48,7 @@ class Scene:
     def oracle_filter(self) -> SafetyFilter:
         """The filter built on the real model (same controller and solver): what perfect learning gives."""
         specs = self.config.barriers_of(self.cell)
-        cbfs = [_hocbf(spec, bar, self.real, self.config.source, spec.where)
+        cbfs = [_hocbf(spec, bar, self.real, self.config, spec.where)
                 for spec, bar in zip(specs, self.barriers)]
         return SafetyFilter(self.real, cbfs, self.controller, self.solver, **self._fast)
 
@@ -62,12 +64,12 @@ def build_system(config: StudyConfig) -> System:
     kwargs: dict[str, Any] = dict(spec.params)
     if spec.control_bounds is not None:  # absent: the plugin's default box
         kwargs["control_bounds"] = None if spec.control_bounds == "none" else spec.control_bounds
-    return _guard(config.source, "system", lambda: make_system(spec.name, **kwargs))
+    return _guard(config, "system", lambda: make_system(spec.name, **kwargs))
 
 
 def build_barriers(config: StudyConfig, cell: Cell) -> list[Barrier]:
     """The barriers of ``cell`` (its scenario's or the study's)."""
-    return [_guard(config.source, spec.where, lambda s=spec: make_barrier(s.name, **s.params))
+    return [_guard(config, spec.where, lambda s=spec: make_barrier(s.name, **s.params))
             for spec in config.barriers_of(cell)]
 
 
@@ -75,17 +77,17 @@ def build_scene(config: StudyConfig, cell: Cell) -> Scene:
     """Build every object of ``cell``; a plugin's error names the file and the table it came from."""
     src = config.source
     nominal = build_system(config)
-    real = _guard(src, f"sweep (cell {cell.name!r})", lambda: nominal.with_params(**cell.params))
+    real = _guard(config, f"sweep (cell {cell.name!r})", lambda: nominal.with_params(**cell.params))
     barriers = build_barriers(config, cell)
     starts = config.evaluation.starts + len(config.sampler.include)
     width = nominal.state_dim + nominal.control_dim + len(barriers) + 2  # x, u, h, t, flags per step
     refuse_huge(config, starts * (config.integration.steps + 1) * width * 8 * ROLLOUT_COPIES,
                 {"evaluation.starts": starts, "integration.steps": config.integration.steps},
                 "the evaluation rollouts of one method")
-    cbfs = [_hocbf(spec, bar, nominal, src, spec.where)
+    cbfs = [_hocbf(spec, bar, nominal, config, spec.where)
             for spec, bar in zip(config.barriers_of(cell), barriers)]
-    controller = _guard(src, "controller", lambda: _controller(config, nominal))
-    solver = _guard(src, "solver", lambda: make_solver(config.solver.name, policy=config.solver.policy,
+    controller = _guard(config, "controller", lambda: _controller(config, nominal))
+    solver = _guard(config, "solver", lambda: make_solver(config.solver.name, policy=config.solver.policy,
                                                        **config.solver.params))
     goal = _goal(config, nominal)
     train_sampler, eval_sampler = make_sampler(config.sampler, nominal.state_dim,
@@ -143,19 +145,20 @@ def _controller(config: StudyConfig, system: System) -> Controller:
     return make_controller(spec.name, **params)
 
 
-def _hocbf(spec: BarrierSpec, barrier: Barrier, system: System, source: str, where: str) -> HOCBF:
+def _hocbf(spec: BarrierSpec, barrier: Barrier, system: System, config: StudyConfig, where: str) -> HOCBF:
     kwargs = {} if spec.relative_degree is None else {"relative_degree": spec.relative_degree}
     if spec.K is not None:
-        return _guard(source, where, lambda: HOCBF.exponential(barrier, system, spec.K, **kwargs))
-    return _guard(source, where, lambda: HOCBF(barrier, system, spec.alphas, spec.c, **kwargs))
+        return _guard(config, where, lambda: HOCBF.exponential(barrier, system, spec.K, **kwargs))
+    return _guard(config, where, lambda: HOCBF(barrier, system, spec.alphas, spec.c, **kwargs))
 
 
-def _guard(source: str, where: str, build):
-    """Run ``build()``; a hocbf error or a bad keyword becomes a `ConfigError` naming ``source`` and ``where``."""
+def _guard(config: StudyConfig, where: str, build):
+    """Run ``build()``; a hocbf error or a bad keyword becomes a `ConfigError` naming the file, the line of the
+    table ``where`` (``barriers[0]``, ``controller``, ``sweep (cell 'slow')``) and the table."""
     try:
         return build()
-    except ConfigError as exc:
-        hint = PLUGIN_HINT if "plugin named" in str(exc) else ""
-        raise ConfigError(f"{source}: {where}: {exc}{hint}") from exc
     except HocbfError as exc:
-        raise ConfigError(f"{source}: {where}: {type(exc).__name__}: {exc}") from exc
+        hint = PLUGIN_HINT if isinstance(exc, ConfigError) and "plugin named" in str(exc) else ""
+        kind = "" if isinstance(exc, ConfigError) else f"{type(exc).__name__}: "
+        path = [int(p) if p.isdigit() else p for p in re.findall(r"\w+", where.split(" (")[0])]
+        raise ConfigError(f"{at(config.source, config.text, path)}: {where}: {kind}{exc}{hint}") from exc

@@ -164,6 +164,10 @@ def config_error(exc: ValidationError, raw: Any, source: str, text: str | None, 
 
 def located(source: str, text: str | None, path: Sequence[str | int], message: str, note: str = "") -> ConfigError:
     """A `ConfigError` ``FILE:LINE NOTE: key.path: message``."""
+    return ConfigError(f"{at(source, text, path)}{note}: {key_path(path) or 'the top level'}: {message}")
+
+
+def at(source: str, text: str | None, path: Sequence[str | int]) -> str:
+    """``FILE:LINE`` of key ``path`` (``FILE`` where the line is not known)."""
     line = locate(text, path)
-    where = f"{source}:{line}" if line is not None else source
-    return ConfigError(f"{where}{note}: {key_path(path) or 'the top level'}: {message}")
+    return f"{source}:{line}" if line is not None else source
