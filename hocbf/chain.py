@@ -15,6 +15,7 @@ from .class_k import ClassK, Linear, as_class_k
 from .errors import ConfigError, HocbfError, NonFiniteError, RelativeDegreeError, ShapeError
 from .jet import Jet, jet_function, lie_gain
 from .system import System
+from .user_code import check_shapes, raise_diagnosed
 
 if TYPE_CHECKING:
     from .residual import ResidualModel
@@ -31,34 +32,16 @@ def sample_states(system: System, n: int = 64, seed: int = 0, scale: float = 2.0
     return x, t
 
 
-def check_shapes(system: System, barrier: Barrier, x: Tensor, t: Tensor) -> None:
-    """Call the user's ``f``, ``g``, ``h`` once and name the one that fails, has the wrong shape or is NaN/inf."""
-    B, n, m = x.shape[0], system.state_dim, system.control_dim
-    for what, fn, want in (("f", system.f, (B, n)), ("g", system.g, (B, n, m)), ("h", barrier.h, (B,))):
-        owner = barrier.name if what == "h" else system.name
-        try:
-            out = fn(x, t)
-        except HocbfError:
-            raise
-        except Exception as exc:  # a bad parameter (L = 0), a bad index: name the function and its input
-            raise ConfigError(f"{owner}.{what}(x, t) failed on sample states x of shape {tuple(x.shape)}: "
-                              f"{type(exc).__name__}: {exc} (check {owner}'s parameters and code)") from exc
-        if not isinstance(out, Tensor) or tuple(out.shape) != want:
-            got = tuple(out.shape) if isinstance(out, Tensor) else type(out).__name__
-            raise ShapeError(f"{owner}.{what}(x, t) for x of shape {tuple(x.shape)} returned {got}, "
-                             f"expected {want}")
-        finite = torch.isfinite(out.reshape(B, -1)).all(1)
-        if not bool(finite.all()):
-            i = int(torch.nonzero(~finite)[0])
-            raise NonFiniteError(f"{owner}.{what}(x, t) is NaN/inf at sample state {x[i].tolist()} (t = {float(t[i])}); "
-                                 "fix it, or pass samples=(x, t) from the states where it is defined")
-
-
 def detect_relative_degree(system: System, barrier: Barrier, x: Tensor, t: Tensor,
                            tol: float = 1e-8, max_degree: int = 6) -> int:
     """The first ``j`` with ``L_g L_f^(j-1) h ≠ 0`` on the sample states (above ``tol``)."""
     for j in range(1, max_degree + 1):
-        gain = lie_gain(system, barrier, j, x, t)
+        try:
+            gain = lie_gain(system, barrier, j, x, t)
+        except HocbfError:
+            raise
+        except Exception as exc:  # a raw torch error: name the function and the pattern
+            raise_diagnosed(system, barrier, x, t, exc)
         if not bool(torch.isfinite(gain).all()):
             raise NonFiniteError(f"L_g L_f^{j - 1} h of {barrier.name} on {system.name} is NaN/inf on sample states: "
                                  "a derivative of f, g or h is not defined there")
@@ -164,7 +147,12 @@ class HOCBF:
 
     def jet(self, x: Tensor, t: Tensor) -> Jet:
         """The nominal jet of ``h`` at ``x: (B, n)``, ``t: (B,)``."""
-        return self._jet(x, t)
+        try:
+            return self._jet(x, t)
+        except HocbfError:
+            raise
+        except Exception as exc:  # a raw torch error: name the function and the pattern
+            raise_diagnosed(self.system, self.barrier, x, t, exc)
 
     def psi(self, x: Tensor, t: Tensor, residual: ResidualModel | None = None) -> Tensor:
         """All ``ψ_0 … ψ_{r-1}``: ``(B, r)``."""
@@ -195,7 +183,7 @@ class HOCBF:
     def row_from_jet(self, jet: Jet, margin: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """`constraint_from_jet` without the finiteness check (no data-dependent branch: traceable)."""
         if self._complex_poles:  # the ECBF row itself: h^(r) + Σ k_j h^(j) >= 0
-            b = -(jet.drift + jet.values @ torch.as_tensor(self.K, dtype=jet.values.dtype))
+            b = -(jet.drift + jet.values @ torch.as_tensor(self.K, dtype=jet.values.dtype, device=jet.values.device))
         else:
             series = taylor.from_derivatives([*jet.values.unbind(1), jet.drift])
             for j in range(self.relative_degree):

@@ -39,3 +39,13 @@ class CheckpointError(HocbfError, ValueError):
 
 class LogError(ConfigError):
     """A malformed robot log (missing columns, non-monotone time, NaN)."""
+
+
+class UserCodeError(ConfigError):
+    """A user's ``f``, ``g`` or ``h`` written in a way the batched autodiff jet cannot differentiate
+    (numpy, a Python number taken from the state, an in-place write into ``x``, rows of the batch mixed,
+    mixed dtypes or devices); the message names the function, the pattern and the fix."""
+
+
+class CastWarning(UserWarning):
+    """A user function returned another dtype or device than the states'; hocbf casts it, and says what to change."""

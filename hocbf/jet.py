@@ -1,9 +1,15 @@
-"""The jet of ``h`` along the drift, by automatic differentiation (`torch.func`).
+"""The jet of ``h`` along the drift, by automatic differentiation (`torch.func`) on the whole batch.
 
 For a barrier of relative degree ``r`` the jet holds ``h, ḣ, …, h^(r-1)`` (total time
 derivatives along ``f``, ``∂/∂t`` included) and the two parts of ``h^(r) = drift + gain·u``:
 ``drift = L_f h^(r-1) + ∂_t h^(r-1)`` and ``gain = L_g h^(r-1)``. The HOCBF chain is then
 evaluated on the jet, and a learned remainder corrects any order of it.
+
+The user's ``f``, ``g``, ``h`` are batched and their rows are independent (checked once at set-up,
+`hocbf.user_code`), so every Jacobian is block-diagonal over the batch: a forward-mode ``jvp``
+with the batched drift as tangent gives each row's directional derivative, and the gradient of
+the batch sum is each row's gradient. No per-sample ``vmap``: in-place writes into fresh
+buffers, masks and ``torch.where`` work as they do outside the jet.
 """
 from __future__ import annotations
 
@@ -12,11 +18,12 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor
-from torch.func import grad, jvp, vmap
+from torch.func import grad, jvp
 
 from .barrier import Barrier
 from .system import System
 
+Fn = Callable[[Tensor, Tensor], Tensor]
 Level = Callable[[Tensor, Tensor], tuple[Tensor, ...]]
 
 
@@ -48,13 +55,20 @@ class Jet:
         return Jet(values, drift, gain)
 
 
-def per_sample(fn: Callable[[Tensor, Tensor], Tensor]) -> Callable[[Tensor, Tensor], Tensor]:
-    """A batched user function ``fn(x: (B, n), t: (B,))`` as one of ``x: (n,)``, ``t: ()``."""
-    return lambda x, t: fn(x.unsqueeze(0), t.unsqueeze(0))[0]
+def like_state(fn: Fn) -> Fn:
+    """``fn`` with its output cast to the state's dtype and device (a float32 ``f`` on float64 states)."""
+
+    def cast(x: Tensor, t: Tensor) -> Tensor:
+        out = fn(x, t)
+        if isinstance(out, Tensor) and out.is_floating_point() and (out.dtype != x.dtype or out.device != x.device):
+            out = out.to(dtype=x.dtype, device=x.device)
+        return out
+
+    return cast
 
 
-def _along_drift(level: Level, f: Callable[[Tensor, Tensor], Tensor]) -> Level:
-    """One more order: append ``d/dt`` of the last value, ``∇φ·f + ∂_t φ``."""
+def _along_drift(level: Level, f: Fn) -> Level:
+    """One more order: append ``d/dt`` of the last value, ``∇φ·f + ∂_t φ`` (row by row)."""
 
     def next_level(x: Tensor, t: Tensor) -> tuple[Tensor, ...]:
         values, tangents = jvp(level, (x, t), (f(x, t), torch.ones_like(t)))
@@ -64,38 +78,41 @@ def _along_drift(level: Level, f: Callable[[Tensor, Tensor], Tensor]) -> Level:
 
 
 def levels(system: System, barrier: Barrier, order: int) -> Level:
-    """Per-sample ``(x, t) → (h, ḣ, …, h^(order-1))`` along the drift."""
-    f, h = per_sample(system.f), per_sample(barrier.h)
+    """Batched ``(x: (B, n), t: (B,)) → (h, ḣ, …, h^(order-1))``, each ``(B,)``, along the drift."""
+    f, h = like_state(system.f), like_state(barrier.h)
     level: Level = lambda x, t: (h(x, t),)  # noqa: E731
     for _ in range(order - 1):
         level = _along_drift(level, f)
     return level
 
 
+def _gradient_of_last(level: Level) -> Callable[[Tensor, Tensor], tuple[tuple[Tensor, Tensor], tuple[Tensor, ...]]]:
+    """``(x, t) → ((∇_x φ: (B, n), ∂_t φ: (B,)), values)`` for the last value ``φ`` of ``level``."""
+
+    def last_sum(x: Tensor, t: Tensor) -> tuple[Tensor, tuple[Tensor, ...]]:
+        values = level(x, t)
+        return values[-1].sum(), values  # block-diagonal Jacobian: the sum's gradient is each row's
+
+    return grad(last_sum, argnums=(0, 1), has_aux=True)
+
+
 def jet_function(system: System, barrier: Barrier, r: int) -> Callable[[Tensor, Tensor], Jet]:
     """Batched ``(x: (B, n), t: (B,)) → Jet`` for relative degree ``r``, by autodiff."""
-    f, g = per_sample(system.f), per_sample(system.g)
-    level = levels(system, barrier, r)
-
-    def last(x: Tensor, t: Tensor) -> tuple[Tensor, tuple[Tensor, ...]]:
-        values = level(x, t)
-        return values[-1], values
-
-    def one(x: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        (gx, gt), values = grad(last, argnums=(0, 1), has_aux=True)(x, t)
-        return torch.stack(values), gx @ f(x, t) + gt, gx @ g(x, t)
-
-    batched = vmap(one)
+    f, g = like_state(system.f), like_state(system.g)
+    gradient = _gradient_of_last(levels(system, barrier, r))
 
     def jet(x: Tensor, t: Tensor) -> Jet:
-        values, drift, gain = batched(x, t.to(x.dtype))
-        return Jet(values, drift, gain)
+        t = t.to(dtype=x.dtype, device=x.device)
+        (gx, gt), values = gradient(x, t)
+        drift = (gx * f(x, t)).sum(-1) + gt
+        gain = torch.einsum("bn,bnm->bm", gx, g(x, t))
+        return Jet(torch.stack(values, dim=1), drift, gain)
 
     return jet
 
 
 def lie_gain(system: System, barrier: Barrier, order: int, x: Tensor, t: Tensor) -> Tensor:
     """``L_g h^(order-1)`` at ``x: (B, n)``: ``(B, m)`` (the relative-degree test)."""
-    level = levels(system, barrier, order)
-    gx = vmap(grad(lambda x_, t_: level(x_, t_)[-1]))(x, t)
-    return torch.einsum("bn,bnm->bm", gx, vmap(per_sample(system.g))(x, t))
+    t = t.to(dtype=x.dtype, device=x.device)
+    (gx, _), _ = _gradient_of_last(levels(system, barrier, order))(x, t)
+    return torch.einsum("bn,bnm->bm", gx, like_state(system.g)(x, t))
