@@ -31,6 +31,9 @@ SCALAR = frozenset({"item", "__float__", "__int__", "__bool__", "__index__", "__
 NUMPY = frozenset({"numpy", "__array__"})
 #: in-place methods that change no values
 NOT_WRITES = frozenset({"requires_grad_", "retain_grad", "share_memory_", "record_stream"})
+#: the augmented assignments (``x += 1``)
+AUGMENTED = frozenset(f"__i{op}__" for op in ("add", "sub", "mul", "truediv", "floordiv", "mod", "pow", "matmul",
+                                               "and", "or", "xor", "lshift", "rshift"))
 
 #: the fix of each pattern; ``{fn}`` is ``Car.g``, ``{what}`` is ``g``
 FIXES = {
@@ -58,7 +61,7 @@ MESSAGES = (
     ("input", ("leaf Variable that requires grad is being used in an in-place",)),
     ("numpy", ("numpy", "Cannot access data pointer of Tensor that doesn't have storage")),
     ("scalar", ("_local_scalar_dense", ".item()", "data-dependent")),
-    ("device", ("same device", "device type")),
+    ("device", ("same device", "expected device", "device type")),
     ("dtype", ("scalar type", "same dtype", "dtype")),
 )
 
@@ -108,7 +111,7 @@ class _Watch(TorchFunctionMode):
 
 def _writes(name: str) -> bool:
     """Whether a tensor method of this name writes into its first argument."""
-    return name == "__setitem__" or (name.startswith("__i") and name.endswith("__")) or (
+    return name == "__setitem__" or name in AUGMENTED or (
         name.endswith("_") and not name.startswith("_") and name not in NOT_WRITES)
 
 

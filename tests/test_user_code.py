@@ -407,6 +407,8 @@ BAD = {
                       "ClockCar.f", ["writes into its input t", "t.add_(...)"]),
     "float32 matmul in g": (lambda: _car("MatCar", g=lambda self, x, t: Car.g(self, x, t) @ torch.eye(2)),
                             "MatCar.g", ["mixes dtypes", "torch.float64", "dtype=x.dtype"]),
+    "a tensor on another device in g": (lambda: _car("MetaCar", g=lambda self, x, t: Car.g(self, x, t) + torch.ones(
+        x.shape[0], 4, 2, dtype=x.dtype, device="meta")), "MetaCar.g", ["another device", "(cpu)", "device=x.device"]),
     "batch mean in f": (lambda: _car("MeanCar", f=lambda self, x, t: Car.f(self, x - x.mean(0), t)),
                         "MeanCar.f", ["mixes rows of the batch", "dim=0", "dim=-1"]),
     "cumsum over the batch in g": (lambda: _car("SumCar", g=lambda self, x, t: Car.g(self, x.cumsum(0), t)),
