@@ -13,6 +13,7 @@ buffers, masks and ``torch.where`` work as they do outside the jet.
 """
 from __future__ import annotations
 
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -21,6 +22,7 @@ from torch import Tensor
 from torch.func import grad, jvp
 
 from .barrier import Barrier
+from .errors import CastWarning
 from .system import System
 
 Fn = Callable[[Tensor, Tensor], Tensor]
@@ -55,12 +57,23 @@ class Jet:
         return Jet(values, drift, gain)
 
 
-def like_state(fn: Fn) -> Fn:
-    """``fn`` with its output cast to the state's dtype and device (a float32 ``f`` on float64 states)."""
+def warn_device_copy(name: str, out: Tensor, x: Tensor) -> None:
+    """`CastWarning`: ``name`` returns ``out`` on another device than the states ``x``."""
+    warnings.warn(f"{name}(x, t) returns a tensor on {out.device} for states on {x.device}: hocbf copies it over "
+                  "on every call; create its tensors with device=x.device", CastWarning, stacklevel=4)
+
+
+def like_state(fn: Fn, name: str = "a user function") -> Fn:
+    """``fn`` with its output cast to the state's dtype and device (a float32 ``f`` on float64 states);
+    a copy between devices warns once (`CastWarning`), naming ``name``."""
+    warned = []
 
     def cast(x: Tensor, t: Tensor) -> Tensor:
         out = fn(x, t)
         if isinstance(out, Tensor) and out.is_floating_point() and (out.dtype != x.dtype or out.device != x.device):
+            if out.device != x.device and not warned:
+                warned.append(True)
+                warn_device_copy(name, out, x)
             out = out.to(dtype=x.dtype, device=x.device)
         return out
 
@@ -79,7 +92,7 @@ def _along_drift(level: Level, f: Fn) -> Level:
 
 def levels(system: System, barrier: Barrier, order: int) -> Level:
     """Batched ``(x: (B, n), t: (B,)) → (h, ḣ, …, h^(order-1))``, each ``(B,)``, along the drift."""
-    f, h = like_state(system.f), like_state(barrier.h)
+    f, h = like_state(system.f, f"{system.name}.f"), like_state(barrier.h, f"{barrier.name}.h")
     level: Level = lambda x, t: (h(x, t),)  # noqa: E731
     for _ in range(order - 1):
         level = _along_drift(level, f)
@@ -98,7 +111,7 @@ def _gradient_of_last(level: Level) -> Callable[[Tensor, Tensor], tuple[tuple[Te
 
 def jet_function(system: System, barrier: Barrier, r: int) -> Callable[[Tensor, Tensor], Jet]:
     """Batched ``(x: (B, n), t: (B,)) → Jet`` for relative degree ``r``, by autodiff."""
-    f, g = like_state(system.f), like_state(system.g)
+    f, g = like_state(system.f, f"{system.name}.f"), like_state(system.g, f"{system.name}.g")
     gradient = _gradient_of_last(levels(system, barrier, r))
 
     def jet(x: Tensor, t: Tensor) -> Jet:
@@ -115,4 +128,4 @@ def lie_gain(system: System, barrier: Barrier, order: int, x: Tensor, t: Tensor)
     """``L_g h^(order-1)`` at ``x: (B, n)``: ``(B, m)`` (the relative-degree test)."""
     t = t.to(dtype=x.dtype, device=x.device)
     (gx, _), _ = _gradient_of_last(levels(system, barrier, order))(x, t)
-    return torch.einsum("bn,bnm->bm", gx, like_state(system.g)(x, t))
+    return torch.einsum("bn,bnm->bm", gx, like_state(system.g, f"{system.name}.g")(x, t))

@@ -21,6 +21,7 @@ from torch.overrides import TorchFunctionMode
 
 from .barrier import Barrier
 from .errors import CastWarning, ConfigError, HocbfError, NonFiniteError, ShapeError, UserCodeError
+from .jet import like_state, warn_device_copy
 from .system import System
 
 Fn = Callable[[Tensor, Tensor], Tensor]
@@ -157,8 +158,7 @@ def _cast(fn_name: str, out: Tensor, x: Tensor) -> Tensor:
     if out.dtype == x.dtype and out.device == x.device:
         return out
     if out.device != x.device:
-        warnings.warn(f"{fn_name}(x, t) returns a tensor on {out.device} for states on {x.device}: hocbf copies it "
-                      "over on every call; create its tensors with device=x.device", CastWarning, stacklevel=4)
+        warn_device_copy(fn_name, out, x)
     elif torch.finfo(out.dtype).eps > torch.finfo(x.dtype).eps:
         warnings.warn(f"{fn_name}(x, t) returns {out.dtype} for {x.dtype} states: hocbf casts it to {x.dtype}, "
                       f"but it was computed to {out.dtype}'s precision; create its tensors with dtype=x.dtype",
@@ -175,7 +175,10 @@ def check_rows(fn_name: str, fn: Fn, x: Tensor, t: Tensor, out: Tensor) -> None:
     x2, t2 = x.clone(), t.clone()
     x2[k] = 1.5 * x[k] + 0.5
     t2[k] = t[k] + 0.5
-    out2 = fn(x2, t2).to(out).reshape(B, -1)
+    try:
+        out2 = fn(x2, t2).to(out).reshape(B, -1)
+    except Exception:  # noqa: BLE001 - undefined at the perturbed state: rows cannot be compared there
+        return
     base = out.reshape(B, -1)
     others = torch.ones(B, dtype=torch.bool, device=x.device)
     others[k] = False
@@ -225,14 +228,12 @@ def raise_diagnosed(system: System, barrier: Barrier, x: Tensor, t: Tensor, exc:
     """Raise the named error behind ``exc``, a failure of the jet of ``barrier`` on ``system`` at ``x``, ``t``."""
     if type(x) is not Tensor:  # being traced (the fast path): its own error says what failed
         raise exc
-    from .jet import like_state
-
     t = t.to(dtype=x.dtype, device=x.device)
     for what, fn in (("f", system.f), ("g", system.g), ("h", barrier.h)):
         name = f"{barrier.name if what == 'h' else system.name}.{what}"
         call_watched(name, fn, x, t)
         try:
-            _differentiate(like_state(fn), x, t)
+            _differentiate(like_state(fn, name), x, t)
         except Exception as inner:
             kind = _pattern(inner)
             if kind is not None:

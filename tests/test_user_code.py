@@ -485,3 +485,19 @@ def test_a_function_nan_at_the_perturbed_state_does_not_mix_rows():
     cbf = HOCBF(Bounded(), hocbf.make_system("double-integrator"), relative_degree=2, samples=(x, t))
     p, v = x[:, 0], x[:, 2]
     torch.testing.assert_close(cbf.jet(x, t).values[:, 1], -v / (2 * torch.sqrt(5 - p)), atol=1e-12, rtol=0)
+
+
+def test_a_copy_between_devices_warns_once_naming_the_function():
+    """The jet casts a g returning another device's tensor to the states' device, and says so once."""
+
+    class Elsewhere(Car):
+        def g(self, x, t):
+            return super().g(x, t).to("meta")
+
+    from hocbf.jet import like_state
+
+    g = like_state(Elsewhere().g, "Elsewhere.g")
+    x, t = samples(4, 3)
+    with pytest.warns(CastWarning, match=r"Elsewhere.g\(x, t\) returns a tensor on meta for states on cpu"):
+        with pytest.raises(NotImplementedError):  # a meta tensor has no data to copy back (a real device has)
+            g(x, t)
