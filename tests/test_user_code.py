@@ -278,9 +278,9 @@ def test_catalogue_fast_path_agrees_or_falls_back(entry):
         warnings.simplefilter("always")
         fast = compile_filter(filt)
     fell_back = [w for w in caught if issubclass(w.category, FastPathWarning)]
-    assert fast.active == (not fell_back) == (entry not in FAST_FALLBACK), [str(w.message) for w in fell_back]
-    if fell_back:
-        assert FAST_FALLBACK[entry] in str(fell_back[0].message)
+    assert fast.active == (not fell_back), [str(w.message) for w in fell_back]
+    if fell_back:  # only the known cases, for the known reason (a fast path that learns them may trace them)
+        assert entry in FAST_FALLBACK and FAST_FALLBACK[entry] in str(fell_back[0].message), str(fell_back[0].message)
     for B in (1, 30):
         x, t = samples(system.state_dim, B, seed=3)
         got, want = fast.filter(x, t), filt.filter(x, t)
