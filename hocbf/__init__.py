@@ -15,6 +15,7 @@ from .residual import Remainder, ResidualModel, ZeroResidual
 from .safety_filter import FilterResult, SafetyFilter
 from .simulate import Trajectory, rk4_step, simulate
 from .system import System
+from . import fastpath as _fastpath  # noqa: E402,F401 - registers the "fast" accelerator (hocbf.compiled)
 
 __version__ = "0.1.0"
 

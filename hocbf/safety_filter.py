@@ -5,15 +5,22 @@ import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from typing import Literal, Union
+
 import torch
 from torch import Tensor
 
 from .chain import HOCBF
+from .compiled import DEFAULT_ACCELERATOR, CompiledStep, FusedRollout, accelerator
 from .controller import Controller
 from .errors import ConfigError, ShapeError
-from .qp import QPBackend, QPProblem
+from .qp import QPBackend, QPProblem, QPResult
 from .residual import ResidualModel
+from .solver_choice import choose_solver, too_many_rows
 from .system import System, check_batch
+
+#: ``SafetyFilter(fast=...)``: ``"auto"``, ``True`` or ``False``
+FastMode = Union[bool, Literal["auto"]]
 
 
 @dataclass
@@ -31,23 +38,31 @@ class FilterResult:
 
 
 class SafetyFilter:
-    """``u* = argmin ½‖u − k(x, t)‖²`` s.t. one HOCBF row per barrier and the system's input box.
+    """``u* = argmin ½‖u − k‖²`` s.t. one HOCBF row per barrier and the system's input box.
+
+    ``k`` is the controller's ``k(x, t)``, or the ``u_nominal`` given to `filter` (a policy's
+    action, a joystick): the controller may then be ``None``.
 
     Args:
         system: the model the filter believes (nominal); its ``control_bounds`` give the box.
         cbfs: the HOCBFs (each built on ``system``).
-        controller: the nominal controller ``k``.
-        solver: a `QPBackend` or a registered solver name (``"closed-form"``, ``"piqp"``, …).
+        controller: the nominal controller ``k`` (``None``: every call passes ``u_nominal``).
+        solver: ``"auto"`` (the closed form for one row, ``active-set`` for more, see
+            `hocbf.solver_choice`), a registered solver name (``"closed-form"``, ``"daqp"``, …)
+            or a `QPBackend` instance.
         residuals: one `ResidualModel` (or ``None``) per HOCBF.
-        policy: the infeasibility policy when ``solver`` is a name (``"slack"`` or ``"raise"``).
-        fast: run the step as generated code (`hocbf.fastpath.FastFilter`, traced on first use),
-            equal to the autodiff filter to rounding; it falls back to autodiff where it cannot.
+        policy: the infeasibility policy (``"slack"``, ``"raise"``) of a solver given by name
+            (``None``: the backend's default); with an instance it must equal the instance's.
+        fast: ``"auto"``: the step runs as generated code (the ``"fast"`` accelerator,
+            `hocbf.fastpath`) wherever it agrees with autodiff to 1e-9 on sample states at set-up
+            (on the first call), else autodiff with one `FastPathWarning` saying why; ``True``:
+            the same, and an error when no accelerator is registered; ``False``: autodiff only.
     """
 
-    def __init__(self, system: System, cbfs: HOCBF | Sequence[HOCBF], controller: Controller,
-                 solver: str | QPBackend = "closed-form",
+    def __init__(self, system: System, cbfs: HOCBF | Sequence[HOCBF], controller: Controller | None = None,
+                 solver: str | QPBackend = "auto",
                  residuals: ResidualModel | Sequence[ResidualModel | None] | None = None,
-                 policy: str = "slack", fast: bool = False) -> None:
+                 policy: str | None = None, fast: FastMode = "auto") -> None:
         self.system = system
         self.cbfs = [cbfs] if isinstance(cbfs, HOCBF) else list(cbfs)
         if not self.cbfs:
@@ -58,15 +73,15 @@ class SafetyFilter:
                                   f"got {type(cbf).__name__}")
             if cbf.system.control_dim != system.control_dim:
                 raise ConfigError(f"{cbf} has control_dim {cbf.system.control_dim}, the system {system.control_dim}")
+        if fast not in (True, False, "auto") or (fast != "auto" and not isinstance(fast, bool)):
+            raise ConfigError(f"SafetyFilter fast must be 'auto', True or False, got {fast!r}")
         self.controller = controller
-        if isinstance(solver, str):
-            from .registry import make_solver
-
-            solver = make_solver(solver, policy=policy)
-        self.solver: QPBackend = solver
+        self.solver: QPBackend
+        self.solver, self.solver_reason = choose_solver(solver, policy, len(self.cbfs), system.control_dim,
+                                                        system.control_bounds is not None)
         self.residuals = self._check_residuals(residuals)
-        self.fast = bool(fast)
-        self._fast_filter = None
+        self.fast: FastMode = fast
+        self._step: CompiledStep | None = None
 
     def _check_residuals(self, residuals) -> list[ResidualModel | None]:
         if residuals is None:
@@ -86,18 +101,44 @@ class SafetyFilter:
         """The same filter with other residuals."""
         return SafetyFilter(self.system, self.cbfs, self.controller, self.solver, residuals, fast=self.fast)
 
-    def compiled(self):
-        """The `hocbf.fastpath.FastFilter` of this filter (traced on first call, kept after)."""
-        if self._fast_filter is None:
-            from .fastpath import FastFilter
+    # the compiled step (through the `hocbf.compiled` seam) -------------------------------------
+    def compiled(self) -> CompiledStep | None:
+        """The accelerator's compiled step of this filter (made on first call, kept after);
+        ``None`` with ``fast=False`` or, under ``"auto"``, when no accelerator is registered."""
+        if self.fast is False:
+            return None
+        if self._step is None:
+            factory = accelerator(DEFAULT_ACCELERATOR)
+            if factory is None:
+                if self.fast is True:
+                    raise ConfigError(f"SafetyFilter(fast=True) needs the {DEFAULT_ACCELERATOR!r} accelerator: "
+                                      "import hocbf (or hocbf.fastpath), which registers it")
+                return None
+            self._step = factory(self, self.fast is True)
+        return self._step
 
-            self._fast_filter = FastFilter(self)
-        return self._fast_filter
+    def describe(self) -> str:
+        """What runs, and why: the rows (generated code or autodiff) and the QP (fused or which backend)."""
+        step = self.compiled()
+        if step is not None:
+            return step.describe()
+        why = "fast=False" if self.fast is False else "no accelerator registered"
+        return (f"rows: autodiff (torch.func) ({why}); QP: backend {self.solver.name!r} in torch "
+                f"({self.solver_reason})")
 
+    def _accelerated(self, x: Tensor, t: Tensor, u_nominal: Tensor | None, solve: bool) -> FilterResult | None:
+        """The compiled step's result, or ``None`` where autodiff runs."""
+        if self.fast is False or not (isinstance(x, Tensor) and isinstance(t, Tensor)):
+            return None  # the compiled step checks shapes and dtypes itself, else autodiff
+        step = self.compiled()
+        return None if step is None else step.run(x, t, u_nominal, solve)
+
+    # the filter --------------------------------------------------------------------------------
     def constraints(self, x: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Stacked rows ``A: (B, q, m)``, ``b: (B, q)`` and barrier values ``h: (B, q)``."""
-        if self.fast and isinstance(x, Tensor) and isinstance(t, Tensor):  # it checks shapes, else autodiff
-            return self.compiled().constraints(x, t)
+        result = self._accelerated(x, t, None, solve=False) if self.controller is not None else None
+        if result is not None:
+            return result.a, result.b, result.h
         return self._constraints_autodiff(x, t)
 
     def _constraints_autodiff(self, x: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -110,31 +151,50 @@ class SafetyFilter:
             rows_a.append(a), rows_b.append(b), values.append(jet.values[:, 0])
         return torch.stack(rows_a, 1), torch.stack(rows_b, 1), torch.stack(values, 1)
 
-    def filter(self, x: Tensor, t: Tensor) -> FilterResult:
-        """Filter a batch ``x: (B, n)``, ``t: (B,)``."""
-        if self.fast and isinstance(x, Tensor) and isinstance(t, Tensor):  # it checks shapes, else autodiff
-            return self.compiled().filter(x, t)
-        return self._filter_autodiff(x, t)
+    def filter(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None) -> FilterResult:
+        """Filter a batch ``x: (B, n)``, ``t: (B,)``; ``u_nominal: (B, m)`` replaces the controller's ``k``."""
+        result = self._accelerated(x, t, u_nominal, solve=True)
+        return result if result is not None else self._filter_autodiff(x, t, u_nominal)
 
-    def _filter_autodiff(self, x: Tensor, t: Tensor) -> FilterResult:
-        check_batch(self.system, x, t)
-        u_nom = self.controller(x, t)
+    def nominal(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None) -> Tensor:
+        """``k``: the given ``u_nominal`` or the controller's, checked to be ``(B, m)``."""
         B, m = x.shape[0], self.system.control_dim
-        if tuple(u_nom.shape) != (B, m):
-            raise ShapeError(f"controller {self.controller.name} returned {tuple(u_nom.shape)}, expected {(B, m)}")
+        if u_nominal is None:
+            if self.controller is None:
+                raise ConfigError("SafetyFilter has no controller: pass u_nominal=(B, m) to filter/__call__")
+            u_nominal, what = self.controller(x, t), f"controller {self.controller.name} returned"
+        else:
+            what = "u_nominal has shape"
+        if not isinstance(u_nominal, Tensor) or tuple(u_nominal.shape) != (B, m):
+            shape = tuple(u_nominal.shape) if isinstance(u_nominal, Tensor) else type(u_nominal).__name__
+            raise ShapeError(f"{what} {shape}, expected {(B, m)} (B states, m = {m} controls)")
+        return u_nominal
+
+    def solve(self, u_nom: Tensor, A: Tensor, b: Tensor, x: Tensor) -> QPResult:
+        """The filter's backend on rows ``A: (B, q, m)``, ``b: (B, q)`` with the box at ``x``."""
+        problem = self.system.bounds(x)
+        B, m = u_nom.shape
+        lb, ub = (None, None) if problem is None else (problem[0].expand(B, m), problem[1].expand(B, m))
+        error = too_many_rows(self.solver, A.shape[1])
+        if error:
+            raise ConfigError(error)
+        return self.solver(QPProblem(u_nom, A, b, lb, ub))
+
+    def _filter_autodiff(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None) -> FilterResult:
+        check_batch(self.system, x, t)
+        u_nom = self.nominal(x, t, u_nominal)
         A, b, h = self._constraints_autodiff(x, t)
-        box = self.system.bounds(x)
-        lb, ub = (None, None) if box is None else (box[0].expand(B, m), box[1].expand(B, m))
-        result = self.solver(QPProblem(u_nom, A, b, lb, ub))
+        result = self.solve(u_nom, A, b, x)
         return FilterResult(result.u, u_nom, result.status, A, b, h, result.slack)
 
-    def __call__(self, x: Tensor, t: Tensor) -> Tensor:
+    def __call__(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None) -> Tensor:
         """The filtered input ``(B, m)``."""
-        return self.filter(x, t).u
+        return self.filter(x, t, u_nominal).u
 
-    def fused_step(self, system: System, dt: float):
-        """With ``fast``, the filter and one RK4 step of ``system`` fused (for `simulate`); else ``None``."""
-        return self.compiled().fused_step(system, dt) if self.fast else None
+    def fused_step(self, system: System, dt: float) -> FusedRollout | None:
+        """The filter and one RK4 step of ``system`` fused by the accelerator (for `simulate`); else ``None``."""
+        step = self.compiled() if self.controller is not None else None
+        return None if step is None else step.fused_step(system, dt)
 
     def check_start(self, x0: Tensor, t0: Tensor) -> None:
         """Warn when a start lies outside ``∩ C_j`` (some ``ψ_j < 0``), naming it."""
@@ -149,6 +209,13 @@ class SafetyFilter:
                     "or infeasible there (HOCBF.for_initial_set picks c_j for a start set)",
                     stacklevel=2)
 
+    def label(self) -> str:
+        """A short name: the barriers, the controller and the solver (no set-up)."""
+        ctrl = self.controller.name if self.controller is not None else None
+        return f"SafetyFilter({self.cbfs}, controller={ctrl}, solver={self.solver}"
+
     def __repr__(self) -> str:
-        fast = ", fast=True" if self.fast else ""
-        return f"SafetyFilter({self.cbfs}, controller={self.controller.name}, solver={self.solver}{fast})"
+        fast = "" if self.fast == "auto" else f", fast={self.fast}"
+        runs = self._step.describe() if self._step is not None else (
+            "autodiff" if self.fast is False else "fast path set up on the first call")
+        return f"{self.label()}{fast}; {runs})"

@@ -10,6 +10,7 @@ import torch
 from torch import Tensor
 
 from .barrier import Barrier
+from .compiled import FusedRollout
 from .errors import ConfigError, NonFiniteError
 from .qp import INFEASIBLE
 from .system import System, check_batch
@@ -61,9 +62,9 @@ def simulate(system: System, policy: Policy, x0: Tensor, dt: float, steps: int, 
              stop_on_goal: bool = False, tol: float = 0.0, check_start: bool = True) -> Trajectory:
     """Roll ``policy`` out on ``system`` (the real one) from ``x0: (B, n)`` for ``steps`` steps.
 
-    ``policy`` is any ``(x, t) → u``; a `SafetyFilter`'s QP statuses are counted per state. A fast
-    filter (``SafetyFilter(..., fast=True)`` or `hocbf.fastpath.compile_filter`) runs the filter,
-    the RK4 step and the bookkeeping as generated code, with the same results.
+    ``policy`` is any ``(x, t) → u``; a `SafetyFilter`'s QP statuses are counted per state. A filter
+    whose accelerator offers a fused step (`hocbf.compiled.FusedRollout`: the default fast path)
+    runs the filter, the RK4 step and the bookkeeping as generated code, with the same results.
     ``barriers`` default to the filter's. With ``stop_on_goal`` a state freezes once
     ``goal(x)`` holds, and the loop ends when every state has.
     """
@@ -78,9 +79,7 @@ def simulate(system: System, policy: Policy, x0: Tensor, dt: float, steps: int, 
     barriers = list(barriers or [])
     fused = _fused_step(filt, system, dt, x0, barriers)
     if fused is not None:
-        from .fastpath.rollout import simulate_fused
-
-        return simulate_fused(fused, system, x0, dt, steps, t0, barriers, goal, stop_on_goal, tol, check_start)
+        return fused.simulate(system, x0, dt, steps, t0, barriers, goal, stop_on_goal, tol, check_start)
     m = system.control_dim
     xs = torch.empty(B, steps + 1, n, dtype=dtype)
     us = torch.zeros(B, steps, m, dtype=dtype)
@@ -132,8 +131,8 @@ def simulate(system: System, policy: Policy, x0: Tensor, dt: float, steps: int, 
         min_h=min_h, reached_goal=reached, steps=n_steps, infeasible=infeasible, tol=tol)
 
 
-def _fused_step(filt, system: System, dt: float, x0: Tensor, barriers: list[Barrier]):
-    """A fast filter's fused filter + RK4 step when it applies (its own barriers, float64), else ``None``."""
+def _fused_step(filt, system: System, dt: float, x0: Tensor, barriers: list[Barrier]) -> FusedRollout | None:
+    """A filter's fused filter + RK4 step when it applies (its own barriers, float64), else ``None``."""
     make = getattr(filt, "fused_step", None)
     if make is None or x0.dtype != torch.float64 or x0.device.type != "cpu":
         return None

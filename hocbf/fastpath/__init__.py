@@ -1,13 +1,20 @@
 """The fast path: a filter step (and a rollout step) traced once and run as generated code.
 
-``compile_filter(filter)`` (or ``SafetyFilter(..., fast=True)``) traces the nominal controller,
-the autodiff jets and HOCBF chains and the closed-form QP at one state into straight-line code:
-C (compiled once, cached on disk) for any batch, or Python floats for one state without a compiler.
+A layer above the core: ``SafetyFilter(fast="auto")`` (the default) reaches it only through the
+`hocbf.compiled` seam, where this package registers `accelerate` as the ``"fast"`` accelerator.
+The passes, one file each (see ``docs/fastpath.md``): `trace` (aten graph) → `interpret` and the
+`rules_*` tables (scalar `Program`, `scalar`) → `codegen` (C or Python kernel) → `cbuild` (build
+and disk cache) → `plan`/`validate`/`filter` (the runtime filter) and `rollout` (fused RK4).
 """
 from __future__ import annotations
 
+from ..compiled import DEFAULT_ACCELERATOR, register_accelerator
 from .cbuild import BuildError, cache_dir, compiler
-from .filter import FastFilter, FastPathWarning, compile_filter
+from .fallback import FastPathWarning
+from .filter import FastFilter, accelerate, compile_filter
 from .scalar import TraceError
 
-__all__ = ["BuildError", "FastFilter", "FastPathWarning", "TraceError", "cache_dir", "compile_filter", "compiler"]
+register_accelerator(DEFAULT_ACCELERATOR, accelerate)
+
+__all__ = ["BuildError", "FastFilter", "FastPathWarning", "TraceError", "accelerate", "cache_dir",
+           "compile_filter", "compiler"]

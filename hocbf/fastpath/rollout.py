@@ -18,10 +18,13 @@ from torch import Tensor
 
 from ..barrier import Barrier
 from ..errors import NonFiniteError
+from ..goal import BoxGoal
 from ..simulate import Trajectory, rk4_step
 from ..system import System
 from .cbuild import BuildError
 from .codegen import Layout, StepSpec, c_kernel
+from .fallback import FastPathWarning
+from .result import raise_if_infeasible
 from .scalar import TraceError
 from .trace import trace
 
@@ -47,6 +50,12 @@ class FusedStep:
         extra = self.fast._extra_inputs(self.compiled, x, t) if self.extra else ()
         return self.fn(x.shape[0], x.data_ptr(), t.data_ptr(), *[e.data_ptr() for e in extra], out.data_ptr())
 
+    def simulate(self, system: System, x0: Tensor, dt: float, steps: int, t0: float, barriers: Sequence[Barrier],
+                 goal: Callable[[Tensor], Tensor] | None, stop_on_goal: bool, tol: float,
+                 check_start: bool) -> Trajectory:
+        """`hocbf.simulate` of this step's filter on ``system`` (the `hocbf.compiled.FusedRollout` seam)."""
+        return simulate_fused(self, system, x0, dt, steps, t0, barriers, goal, stop_on_goal, tol, check_start)
+
     @property
     def extra(self) -> bool:
         """Whether torch computes inputs per step (a residual, an untraceable controller)."""
@@ -69,7 +78,7 @@ def fused_step(fast: FastFilter, system: System, dt: float) -> FusedStep | None:
         fn = c_kernel(spec, compiled.step, rk4)
     except (TraceError, BuildError) as exc:
         warnings.warn(f"hocbf fast rollout off for {system!r}: {exc}; the filter and RK4 run apart",
-                      _warning_class(), stacklevel=3)
+                      FastPathWarning, stacklevel=3)
         fast._rollouts[key] = None
         return None
     lib = fn._hocbf_lib
@@ -87,12 +96,6 @@ def fused_step(fast: FastFilter, system: System, dt: float) -> FusedStep | None:
     step = FusedStep(fast, compiled, spec, spec.layout(True), fn, record, commit, box_goal)
     fast._rollouts[key] = step
     return step
-
-
-def _warning_class():
-    from .filter import FastPathWarning
-
-    return FastPathWarning
 
 
 def simulate_fused(step: FusedStep, system: System, x0: Tensor, dt: float, steps: int, t0: float,
@@ -150,8 +153,6 @@ def simulate_fused(step: FusedStep, system: System, x0: Tensor, dt: float, steps
             result = fast.source._filter_autodiff(x, t)
             out = _unfused_row(step, result, system, x, t, dt)
         elif raise_infeasible:
-            from .result import raise_if_infeasible
-
             raise_if_infeasible(out[:, off_s].to(torch.int64), B)
         nonfinite = step.commit(B, n, m, out.data_ptr(), W, off_u, off_s, off_x, ptr["active"], ptr["x"],
                                 ptr["xs"] + 8 * (k + 1) * n, xs_stride, ptr["us"] + 8 * k * m, us_stride,
@@ -168,8 +169,6 @@ def simulate_fused(step: FusedStep, system: System, x0: Tensor, dt: float, steps
 
 def _box_goal(goal: Callable[[Tensor], Tensor] | None) -> tuple[Tensor, Tensor, Tensor] | None:
     """A `BoxGoal`'s ``(position, center, half_width)`` as C arrays (``None`` for any other goal)."""
-    from ..goal import BoxGoal
-
     if type(goal) is not BoxGoal:
         return None
     pos = torch.tensor(goal.position, dtype=torch.int64)

@@ -1,0 +1,99 @@
+"""What to generate for one filter: the kernel's spec (sizes, inputs, which QP is fused) and its kernels.
+
+This is the one place that decides which QP runs inside the generated code (`fused_qp`); the
+filter's own backend (``hocbf.solver_choice``) solves whatever is not fused.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal
+
+from ..errors import ConfigError, ShapeError
+from . import qp as fused
+from .codegen import CFunction, StepSpec, c_kernel, py_kernel
+from .scalar import TraceError
+from .step import step_function
+from .trace import Traced, trace
+
+if TYPE_CHECKING:
+    from ..safety_filter import SafetyFilter
+
+#: QP backends whose answer is exact (the fused closed form then equals them to rounding)
+EXACT_SOLVERS = ("closed-form", "active-set")
+
+QPMode = Literal["auto", "fused", "solver"]
+Backend = Literal["auto", "c", "python"]
+
+
+@dataclass
+class Kernel:
+    """The kernels of one state of the filter's components (``stamp``: what they were traced from)."""
+
+    stamp: tuple
+    spec: StepSpec
+    step: Traced
+    c: CFunction | None
+    py: Callable[..., tuple[list[float], ...]] | None
+    setup_s: float
+
+    def __post_init__(self) -> None:
+        layout = self.spec.layout(False)
+        self.width = layout.width
+        self.offsets = {name: layout.offset(name) for name in layout.sizes}
+        self.residual = "r" in self.spec.inputs
+        self.torch_controller = "k" in self.spec.inputs
+
+
+def fused_qp(source: SafetyFilter, qp_mode: QPMode) -> tuple[str | None, str]:
+    """The QP the generated code solves (``"row"``, ``"scalar"`` or ``None``: the backend) and why."""
+    m, q, solver = source.system.control_dim, len(source.cbfs), source.solver
+    if solver.max_constraints is not None and q > solver.max_constraints and qp_mode != "fused":
+        return None, f"backend {solver.name!r} refuses {q} rows (its error is raised at call time)"
+    if qp_mode == "solver":
+        return None, f"backend {solver.name!r} kept (qp='solver')"
+    if fused.fusable(m, q):
+        # the interval is cheaper than the breakpoint search
+        return ("scalar" if m == 1 else "row"), f"the exact closed form for {'one control' if m == 1 else 'one row'}"
+    if qp_mode == "fused":
+        raise ConfigError(f"FastFilter qp='fused' has no closed form for m={m} controls and q={q} "
+                          "constraints; use qp='auto' (the filter's backend solves the QP)")
+    return None, f"no fused QP for q={q} rows and m={m} controls yet: backend {solver.name!r} in torch"
+
+
+def make_spec(source: SafetyFilter, qp_mode: QPMode) -> StepSpec:
+    """The kernel's sizes, inputs (``x, t`` and the residuals' ``r``), box and fused QP."""
+    n, m, q = source.system.state_dim, source.system.control_dim, len(source.cbfs)
+    inputs = {"x": n, "t": 0}
+    nr = sum(c.relative_degree + m + 1 for c, r in zip(source.cbfs, source.residuals) if r is not None)
+    if nr:
+        inputs["r"] = nr
+    box = source.system.control_bounds
+    return StepSpec(n, m, q, inputs, box[0] if box else None, box[1] if box else None,
+                    fused_qp(source, qp_mode)[0], float(getattr(source.solver, "slack_weight", 1e6)))
+
+
+def build_kernel(source: SafetyFilter, stamp: tuple, qp_mode: QPMode, backend: Backend, given: bool) -> Kernel:
+    """Trace, emit and build the step; ``given``: the nominal input ``k`` is an input of the kernel.
+
+    A controller that cannot be traced (random exploration noise, a network) runs in torch and
+    its ``u`` enters as the input ``k`` too; the rest is still traced.
+    """
+    spec = make_spec(source, qp_mode)
+    outputs = ["u_nom", "A", "b", "h"]
+    m = spec.m
+    step = None
+    if not given:
+        try:
+            step = trace(step_function(source, traced_controller=True), spec.inputs, outputs)
+        except TraceError:
+            step = None
+    if step is None:
+        spec.inputs["k"] = m
+        step = trace(step_function(source, traced_controller=False), spec.inputs, outputs)
+    if step.shapes["u_nom"] != (m,):
+        raise ShapeError(f"controller {source.controller.name} returned {(1, *step.shapes['u_nom'])}, "
+                         f"expected {(1, m)}")
+    c_fn = c_kernel(spec, step) if backend == "c" else None
+    py_fn = py_kernel(spec, step) if backend == "python" else None
+    return Kernel(stamp, spec, step, c_fn, py_fn, 0.0)

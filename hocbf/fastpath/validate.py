@@ -1,0 +1,67 @@
+"""Validation of a generated kernel against the autodiff filter on seeded sample states."""
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import TYPE_CHECKING
+
+import torch
+from torch import Tensor
+
+from ..chain import sample_states
+from ..qp import QPProblem
+from .plan import EXACT_SOLVERS, Kernel
+
+if TYPE_CHECKING:
+    from ..safety_filter import SafetyFilter
+
+#: how close the fast path must come to the autodiff filter on the sample states at set-up
+VALIDATION_TOL = 1e-9
+#: how many seeded states (``hocbf.chain.sample_states``) the kernel is compared on
+SAMPLES = 16
+
+Execute = Callable[[Kernel, Tensor, Tensor, list[Tensor]], "Tensor | None"]
+
+
+def disagreement(source: SafetyFilter, kernel: Kernel, execute: Execute,
+                 remainders: Callable[[Tensor, Tensor], Tensor | None]) -> str | None:
+    """Why ``kernel`` disagrees with ``source``'s autodiff filter on sample states (``None``: it agrees).
+
+    Each output (``u_nominal, a, b, h`` and the fused ``u``) must match to `VALIDATION_TOL`
+    relative to ``1 + |autodiff|`` (``1e-5`` for ``u`` against an inexact backend). The user's
+    controller is called once (not at all when it runs in torch: it may draw random numbers,
+    whose generator must not advance), so validation has no side effects.
+    """
+    spec = kernel.spec
+    x, t = sample_states(source.system, n=SAMPLES, seed=7)
+    try:
+        with torch.no_grad():
+            A, b, h = source._constraints_autodiff(x, t)
+    except Exception:  # noqa: BLE001 - states where the model itself fails say nothing of the trace
+        return None
+    extra = [remainders(x, t)] if kernel.residual else []
+    if kernel.torch_controller:
+        k = torch.zeros(len(x), spec.m, dtype=torch.float64)
+        extra.append(k)
+    got = execute(kernel, x, t, extra)
+    if got is None:
+        return None
+    off, q, m = kernel.offsets, spec.q, spec.m
+    if not kernel.torch_controller:
+        with torch.no_grad():
+            k = source.controller(x, t)
+    box = source.system.bounds(x)
+    lb, ub = (None, None) if box is None else (box[0].expand(len(x), m), box[1].expand(len(x), m))
+    checks = [("u_nominal", got[:, off["u_nom"]:off["u_nom"] + m], k, VALIDATION_TOL),
+              ("a", got[:, off["A"]:off["A"] + q * m], A.reshape(len(x), -1), VALIDATION_TOL),
+              ("b", got[:, off["b"]:off["b"] + q], b, VALIDATION_TOL),
+              ("h", got[:, off["h"]:off["h"] + q], h, VALIDATION_TOL)]
+    if spec.qp is not None:
+        exact = getattr(source.solver, "name", "") in EXACT_SOLVERS
+        with torch.no_grad():
+            u = source.solver.solve(QPProblem(k.to(torch.float64), A, b, lb, ub)).u
+        checks.append(("u", got[:, off["u"]:off["u"] + m], u, VALIDATION_TOL if exact else 1e-5))
+    for name, g, w, tol in checks:
+        err = float(((g - w).abs() / (1 + w.abs())).max())
+        if not err <= tol:
+            return f"its {name} differs from the autodiff filter's by {err:.3g} on sample states"
+    return None

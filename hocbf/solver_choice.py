@@ -1,0 +1,54 @@
+"""Which QP backend a `SafetyFilter` runs: the one decision point behind ``solver="auto"``."""
+from __future__ import annotations
+
+from .errors import ConfigError
+from .qp import QPBackend
+
+#: the most candidate active sets `active-set` enumerates (``plugins/active_set.py: MAX_CANDIDATES``)
+ACTIVE_SET_CANDIDATES = 1 << 16
+
+
+def auto_solver_name(q: int, m: int, box: bool) -> tuple[str, str]:
+    """The backend ``solver="auto"`` picks for ``q`` rows and ``m`` controls, and why.
+
+    One row: the exact closed form. More: the exact batched `active-set` backend (the fast
+    path fuses the closed form in C wherever one exists, see ``hocbf/fastpath/qp.py: fusable``);
+    too many active sets to enumerate: `daqp`.
+    """
+    if q <= 1:
+        return "closed-form", "one constraint row: the exact closed form"
+    count = 3**m * 2**q if box else 2**q
+    if count <= ACTIVE_SET_CANDIDATES:
+        return "active-set", f"{q} constraint rows: the exact batched active-set backend"
+    return "daqp", f"{q} rows and {m} controls: {count} active sets are too many to enumerate, so daqp"
+
+
+def choose_solver(solver: str | QPBackend, policy: str | None, q: int, m: int, box: bool) -> tuple[QPBackend, str]:
+    """The filter's backend and why: ``"auto"`` (see `auto_solver_name`), a registered name, or an instance.
+
+    ``policy`` applies to a backend built here; an instance keeps its own, and a different
+    ``policy`` given with it is an error (it would otherwise be ignored).
+    """
+    from .registry import make_solver
+
+    kwargs = {} if policy is None else {"policy": policy}
+    if isinstance(solver, str):
+        if solver == "auto":
+            name, why = auto_solver_name(q, m, box)
+            return make_solver(name, **kwargs), f"solver='auto': {why}"
+        return make_solver(solver, **kwargs), f"solver={solver!r} as asked"
+    if policy is not None and getattr(solver, "policy", policy) != policy:
+        raise ConfigError(
+            f"SafetyFilter got policy={policy!r} with a solver instance whose policy is {solver.policy!r}; "
+            f"give the policy to the solver (make_solver({getattr(solver, 'name', 'name')!r}, policy={policy!r})) "
+            "or pass the solver by name")
+    return solver, f"solver {getattr(solver, 'name', type(solver).__name__)!r} given as an instance"
+
+
+def too_many_rows(solver: QPBackend, q: int) -> str | None:
+    """The error for a backend that takes fewer rows than ``q`` (``None`` when it takes them)."""
+    limit = getattr(solver, "max_constraints", None)
+    if limit is None or q <= limit:
+        return None
+    return (f"QP backend {solver.name!r} takes at most {limit} constraint(s), got {q}; use solver='auto' "
+            "(the default: the closed form for one row, 'active-set' for more) or 'active-set', 'daqp', 'piqp'")
