@@ -27,5 +27,6 @@ nav:
   - Study files: studies.md
   - Results: results.md
   - Performance: performance.md
+  - The fast path: fastpath.md
   - Scaling out: scaling.md
   - API: api.md

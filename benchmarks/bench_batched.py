@@ -7,7 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from problems import peer_errors, cbfpy_filter, cbfpy_reason, numpy_qpsolvers_step, states, unicycle_filter
+from problems import (cbfpy_filter, cbfpy_reason, default_filter, numpy_qpsolvers_step, peer_errors, states,
+                      unicycle_filter)
 
 from hocbf.fastpath import compile_filter, compiler
 
@@ -34,6 +35,18 @@ def test_batched_fast(benchmark, B):
     benchmark.group = f"2-batched-B{B:.0e}"
     benchmark.extra_info = {"states": B, "target": {"min_rate": 1e7}, "max_error_vs_autodiff": err}
     benchmark(fast, x, t)
+
+
+@pytest.mark.parametrize("B", SIZES)
+def test_batched_default(benchmark, B):
+    """The default filter (``solver="auto"``, ``fast="auto"``): what a new user gets."""
+    filt = default_filter()
+    x, t = states(B)
+    err = float((filt(x, t) - unicycle_filter()(x, t)).abs().max())
+    benchmark.group = f"2-batched-B{B:.0e}"
+    benchmark.extra_info = {"states": B, "target": {"min_rate": 1e7}, "max_error_vs_autodiff": err,
+                            "describe": filt.describe()}
+    benchmark(filt, x, t)
 
 
 @pytest.mark.parametrize("B", SIZES)

@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from problems import peer_errors, cbfpy_filter, cbfpy_reason, numpy_qpsolvers_step, states, unicycle_filter
+from problems import (cbfpy_filter, cbfpy_reason, default_filter, numpy_qpsolvers_step, peer_errors, states,
+                      unicycle_filter)
 
 from hocbf.fastpath import cbuild, compile_filter, compiler
 
@@ -43,6 +44,18 @@ def test_single_fast(benchmark, backend):
     benchmark.group = GROUP
     benchmark.extra_info = {"states": 1, "target": TARGET, "max_error_vs_autodiff": err, "backend": backend}
     benchmark(fast, x, t)
+
+
+def test_single_default(benchmark):
+    """The default filter (``solver="auto"``, ``fast="auto"``): what a new user gets."""
+    filt = default_filter()
+    xs, ts = states(200, 1)
+    err = float((torch.cat([filt(xs[i:i + 1], ts[i:i + 1]) for i in range(200)])[:, 0].numpy() - _exact(xs)).__abs__().max())
+    x, t = states(1)
+    benchmark.group = GROUP
+    benchmark.extra_info = {"states": 1, "target": {"max_us_per_state": 12}, "max_error_vs_autodiff": err,
+                            "describe": filt.describe()}
+    benchmark(filt, x, t)
 
 
 def test_single_numpy_qpsolvers(benchmark):

@@ -31,6 +31,14 @@ def unicycle_filter(solver: str = "closed-form", fast: bool = False, system=None
     return SafetyFilter(system, [HOCBF.exponential(circle, system, K=K)], ctrl, solver=solver, fast=fast)
 
 
+def default_filter() -> SafetyFilter:
+    """Experiment 1's filter as a new user writes it: ``SafetyFilter(system, cbfs, controller)``."""
+    system = hocbf.make_system("unicycle")
+    circle = hocbf.make_barrier("circle", center=(0.0, 0.0), radius=1.5)
+    ctrl = hocbf.make_controller("go-to-goal", system=system, goal=GOAL_XY)
+    return SafetyFilter(system, [HOCBF.exponential(circle, system, K=K)], ctrl)
+
+
 EXP2_BARRIERS = (("circle", {"center": (-2.0, 1.0), "radius": 0.5}),
                  ("circle", {"center": (1.0, 1.0), "radius": 1.0}),
                  ("ellipse", {"center": (-1.0, -1.0), "axes": (1.0, 0.5)}))

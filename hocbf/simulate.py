@@ -48,6 +48,44 @@ class Trajectory:
         return self.min_h >= -tol
 
 
+@dataclass
+class Recorder:
+    """The buffers a batched rollout fills: ``xs: (B, T+1, n)``, ``us: (B, T, m)``, ``hs: (B, T+1, q)``
+    (``None`` without barriers), per state ``active, reached: (B,)`` bool, ``n_steps, infeasible: (B,)``
+    int and ``min_h: (B,)`` (updated in place)."""
+
+    xs: Tensor
+    us: Tensor
+    hs: Tensor | None
+    active: Tensor
+    reached: Tensor
+    n_steps: Tensor
+    infeasible: Tensor
+    min_h: Tensor
+
+    @classmethod
+    def start(cls, x: Tensor, steps: int, m: int, q: int) -> Recorder:
+        """Empty buffers for ``steps`` steps from ``x: (B, n)`` (recorded as the first state)."""
+        (B, n), dtype = x.shape, x.dtype
+        rec = cls(torch.empty(B, steps + 1, n, dtype=dtype), torch.zeros(B, steps, m, dtype=dtype),
+                  torch.empty(B, steps + 1, q, dtype=dtype) if q else None, torch.ones(B, dtype=torch.bool),
+                  torch.zeros(B, dtype=torch.bool), torch.zeros(B, dtype=torch.long), torch.zeros(B, dtype=torch.long),
+                  torch.full((B,), float("inf"), dtype=dtype))
+        rec.xs[:, 0] = x
+        return rec
+
+    def trajectory(self, t0: float, dt: float, T: int, tol: float) -> Trajectory:
+        """The `Trajectory` of the first ``T`` steps."""
+        B, dtype = self.xs.shape[0], self.xs.dtype
+        barriers = self.hs is not None
+        min_h = self.min_h if barriers else torch.full((B,), float("nan"), dtype=dtype)
+        return Trajectory(
+            t=t0 + dt * torch.arange(T + 1, dtype=dtype), x=self.xs[:, : T + 1], u=self.us[:, :T],
+            h=self.hs[:, : T + 1] if barriers else None,
+            safe=min_h >= -tol if barriers else torch.ones(B, dtype=torch.bool), min_h=min_h,
+            reached_goal=self.reached, steps=self.n_steps, infeasible=self.infeasible, tol=tol)
+
+
 def rk4_step(system: System, x: Tensor, t: Tensor, u: Tensor, dt: float) -> Tensor:
     """One RK4 step of ``x' = f + g u`` with ``u`` held: ``(B, n)``."""
     k1 = system.dynamics(x, t, u)
@@ -71,7 +109,7 @@ def simulate(system: System, policy: Policy, x0: Tensor, dt: float, steps: int, 
     check_batch(system, x0, what="x0")
     if not 0 < dt < math.inf or isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 0:
         raise ConfigError(f"simulate needs a time step dt > 0 and an integer steps >= 0, got dt={dt!r}, steps={steps!r}")
-    B, n = x0.shape
+    B = x0.shape[0]
     dtype = x0.dtype
     filt = policy if hasattr(policy, "filter") and hasattr(policy, "cbfs") else None
     if barriers is None and filt is not None:
@@ -80,26 +118,19 @@ def simulate(system: System, policy: Policy, x0: Tensor, dt: float, steps: int, 
     fused = _fused_step(filt, system, dt, x0, barriers)
     if fused is not None:
         return fused.simulate(system, x0, dt, steps, t0, barriers, goal, stop_on_goal, tol, check_start)
-    m = system.control_dim
-    xs = torch.empty(B, steps + 1, n, dtype=dtype)
-    us = torch.zeros(B, steps, m, dtype=dtype)
-    hs = torch.empty(B, steps + 1, len(barriers), dtype=dtype) if barriers else None
     x = x0.clone()
     t = torch.full((B,), float(t0), dtype=dtype)
     if filt is not None and check_start:
         filt.check_start(x, t)
-    active = torch.ones(B, dtype=torch.bool)
-    reached = torch.zeros(B, dtype=torch.bool)
-    n_steps = torch.zeros(B, dtype=torch.long)
-    infeasible = torch.zeros(B, dtype=torch.long)
-    min_h = torch.full((B,), float("inf"), dtype=dtype)
-    xs[:, 0] = x
+    rec = Recorder.start(x, steps, system.control_dim, len(barriers))
+    xs, us, hs, active, reached, n_steps, infeasible, min_h = (
+        rec.xs, rec.us, rec.hs, rec.active, rec.reached, rec.n_steps, rec.infeasible, rec.min_h)
     T = steps
     for k in range(steps + 1):
         if barriers:
             h = torch.stack([bar.h(x, t) for bar in barriers], dim=1)
             hs[:, k] = h
-            min_h = torch.where(active, torch.minimum(min_h, h.min(1).values), min_h)
+            min_h.copy_(torch.where(active, torch.minimum(min_h, h.min(1).values), min_h))
         if goal is not None:
             reached |= goal(x) & active
             if stop_on_goal:
@@ -123,12 +154,7 @@ def simulate(system: System, policy: Policy, x0: Tensor, dt: float, steps: int, 
         us[:, k] = torch.where(active[:, None], u, us[:, k])
         t = t + dt
         xs[:, k + 1] = x
-    if not barriers:
-        min_h = torch.full((B,), float("nan"), dtype=dtype)
-    return Trajectory(
-        t=t0 + dt * torch.arange(T + 1, dtype=dtype), x=xs[:, : T + 1], u=us[:, :T],
-        h=hs[:, : T + 1] if hs is not None else None, safe=min_h >= -tol if barriers else torch.ones(B, dtype=torch.bool),
-        min_h=min_h, reached_goal=reached, steps=n_steps, infeasible=infeasible, tol=tol)
+    return rec.trajectory(t0, dt, T, tol)
 
 
 def _fused_step(filt, system: System, dt: float, x0: Tensor, barriers: list[Barrier]) -> FusedRollout | None:

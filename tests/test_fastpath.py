@@ -25,10 +25,11 @@ def kernel_cache(tmp_path_factory, monkeypatch):
     monkeypatch.setenv("HOCBF_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "kernels"))
 
 
-def heading_filter(system, barrier, K=(1, 6), solver="closed-form", **kw):
+def heading_filter(system, barrier, K=(1, 6), solver="closed-form", fast=False, **kw):
+    """The filter (autodiff unless ``fast``: the reference the fast path is compared with)."""
     cbf = HOCBF.exponential(barrier, system, K=list(K))
     ctrl = hocbf.make_controller("go-to-goal", system=system, goal=(2.5, 2.5))
-    return SafetyFilter(system, [cbf], ctrl, solver=solver, **kw)
+    return SafetyFilter(system, [cbf], ctrl, solver=solver, fast=fast, **kw)
 
 
 def states(n, B, seed=0, scale=2.0):
@@ -83,7 +84,7 @@ def test_double_integrator_mimo(backend, bounds):
 def test_nonlinear_class_k_chain(unicycle, circle, backend, alphas):
     cbf = HOCBF(circle, unicycle, alphas=alphas, c=[0.8, 1.7])
     ctrl = hocbf.make_controller("go-to-goal", system=unicycle)
-    check(SafetyFilter(unicycle, [cbf], ctrl), backend=backend)
+    check(SafetyFilter(unicycle, [cbf], ctrl, fast=False), backend=backend)
 
 
 def experiment2(unicycle, solver):
@@ -91,7 +92,7 @@ def experiment2(unicycle, solver):
             hocbf.make_barrier("circle", center=(1.0, 1.0), radius=1.0),
             hocbf.make_barrier("ellipse", center=(-1.0, -1.0), axes=(1.0, 0.5))]
     cbfs = [HOCBF.exponential(b, unicycle, K=[1, 6]) for b in bars]
-    return SafetyFilter(unicycle, cbfs, hocbf.make_controller("go-to-goal", system=unicycle), solver=solver)
+    return SafetyFilter(unicycle, cbfs, hocbf.make_controller("go-to-goal", system=unicycle), solver=solver, fast=False)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -124,7 +125,7 @@ def test_mimo_several_barriers_uses_the_backend():
     sys = hocbf.make_system("double-integrator")
     cbfs = [HOCBF.exponential(hocbf.make_barrier("circle", center=c, radius=0.5), sys, K=[2, 3])
             for c in ((0.5, -0.5), (-1.0, 1.0))]
-    filt = SafetyFilter(sys, cbfs, hocbf.make_controller("go-to-goal", system=sys), solver="daqp")
+    filt = SafetyFilter(sys, cbfs, hocbf.make_controller("go-to-goal", system=sys), solver="daqp", fast=False)
     fast = check(filt, backend=BACKENDS[0], tol=1e-10)
     assert fast._compiled.spec.qp is None
     with pytest.raises(ConfigError, match="closed form"):
@@ -224,7 +225,7 @@ def test_non_finite_constraint_is_named_as_by_autodiff(unicycle):
             return torch.sqrt(x[:, 0]) + x[:, 1] ** 2 - 1  # NaN for x < 0
 
     filt = SafetyFilter(unicycle, [HOCBF(Sqrt(), unicycle, relative_degree=2, samples=(torch.ones(4, 3, dtype=torch.float64), torch.zeros(4, dtype=torch.float64)))],
-                        hocbf.make_controller("go-to-goal", system=unicycle))
+                        hocbf.make_controller("go-to-goal", system=unicycle), fast=False)
     fast = compile_filter(filt, validate=False)
     x = torch.tensor([[1.0, 0.5, 0.1], [-1.0, 0.5, 0.1]], dtype=torch.float64)
     t = torch.zeros(2, dtype=torch.float64)
@@ -245,7 +246,7 @@ class NoisyHeading(hocbf.Controller):
 
 def test_untraceable_controller_runs_in_torch(unicycle, circle):
     cbf = HOCBF.exponential(circle, unicycle, K=[1, 6])
-    filt = SafetyFilter(unicycle, [cbf], NoisyHeading(unicycle, 3))
+    filt = SafetyFilter(unicycle, [cbf], NoisyHeading(unicycle, 3), fast=False)
     fast = compile_filter(SafetyFilter(unicycle, [cbf], NoisyHeading(unicycle, 3)))
     assert fast.active and fast._compiled.torch_controller  # validated without drawing from the generator
     x, t = states(3, 30, 6)

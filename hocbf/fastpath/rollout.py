@@ -19,7 +19,7 @@ from torch import Tensor
 from ..barrier import Barrier
 from ..errors import NonFiniteError
 from ..goal import BoxGoal
-from ..simulate import Trajectory, rk4_step
+from ..simulate import Recorder, Trajectory, rk4_step
 from ..system import System
 from .cbuild import BuildError
 from .codegen import Layout, StepSpec, c_kernel
@@ -106,19 +106,13 @@ def simulate_fused(step: FusedStep, system: System, x0: Tensor, dt: float, steps
     B, n = x0.shape
     m, q, W = step.spec.m, step.spec.q, lay.width
     dtype = torch.float64
-    xs = torch.empty(B, steps + 1, n, dtype=dtype)
-    us = torch.zeros(B, steps, m, dtype=dtype)
-    hs = torch.empty(B, steps + 1, q, dtype=dtype)
     x = x0.to(dtype).clone().contiguous()
     t = torch.full((B,), float(t0), dtype=dtype)
     if check_start:
         fast.check_start(x, t)
-    active = torch.ones(B, dtype=torch.bool)
-    reached = torch.zeros(B, dtype=torch.bool)
-    n_steps = torch.zeros(B, dtype=torch.long)
-    infeasible = torch.zeros(B, dtype=torch.long)
-    min_h = torch.full((B,), float("inf"), dtype=dtype)
-    xs[:, 0] = x
+    rec = Recorder.start(x, steps, m, q)
+    xs, us, hs, active, reached, n_steps, infeasible, min_h = (
+        rec.xs, rec.us, rec.hs, rec.active, rec.reached, rec.n_steps, rec.infeasible, rec.min_h)
     T = steps
     off_h, off_u, off_s, off_x = (lay.offset(k) for k in ("h", "u", "status", "x_next"))
     xs_stride, us_stride, hs_stride = (steps + 1) * n, steps * m, (steps + 1) * q
@@ -162,9 +156,7 @@ def simulate_fused(step: FusedStep, system: System, x0: Tensor, dt: float, steps
             raise NonFiniteError(f"simulation of {system.name} became NaN/inf at step {k}, state {nonfinite} "
                                  f"(x = {x[nonfinite].tolist()}, u = {u.tolist()}): check f, g and the policy")
         t.add_(dt)
-    return Trajectory(
-        t=t0 + dt * torch.arange(T + 1, dtype=dtype), x=xs[:, : T + 1], u=us[:, :T], h=hs[:, : T + 1],
-        safe=min_h >= -tol, min_h=min_h, reached_goal=reached, steps=n_steps, infeasible=infeasible, tol=tol)
+    return rec.trajectory(t0, dt, T, tol)
 
 
 def _box_goal(goal: Callable[[Tensor], Tensor] | None) -> tuple[Tensor, Tensor, Tensor] | None:
