@@ -46,11 +46,12 @@ def test_default_filter_is_generated_fused_and_equals_autodiff():
     sys, cbf, ctrl = unicycle_parts()
     default, reference = SafetyFilter(sys, [cbf], ctrl), SafetyFilter(sys, [cbf], ctrl, fast=False)
     assert default.solver.name == "closed-form" and default.fast == "auto"
-    assert "set up on the first call" in repr(default)  # nothing traced in __init__
-    for B in (1, 50):
+    assert "not set up yet" in repr(default)  # nothing traced in __init__
+    for B in (1, 50, 1, 1):  # the third call sets up the generated code
         x, t = batch(3, B, seed=B)
         same(default.filter(x, t), reference.filter(x, t))
-    text = default.describe()
+    assert default._step is not None and default._step.active
+    text = default._step.describe()
     assert "rows: generated" in text and "QP: fused" in text and text in repr(default)
     assert "rows: autodiff" in reference.describe() and "fast=False" in reference.describe()
 
@@ -104,7 +105,7 @@ def test_auto_falls_back_with_one_warning_that_says_why():
     x, t = batch(3, 8)
     with warnings.catch_warnings(record=True) as seen:
         warnings.simplefilter("always")
-        for _ in range(3):
+        for _ in range(5):
             same(filt.filter(x, t), reference.filter(x, t), tol=0)
     fast_warnings = [w for w in seen if issubclass(w.category, FastPathWarning)]
     assert len(fast_warnings) == 1 and "lgamma" in str(fast_warnings[0].message)
@@ -124,14 +125,15 @@ def test_given_actions_are_filtered_without_a_controller(fast):
             return u_policy
 
     want = SafetyFilter(sys, [cbf], Replay(), fast=False).filter(x, t)
-    bare = SafetyFilter(sys, [cbf], fast=fast)
-    same(bare.filter(x, t, u_nominal=u_policy), want)
-    torch.testing.assert_close(bare(x, t, u_nominal=u_policy), want.u, atol=1e-9, rtol=1e-9)
-    # with a controller, u_nominal replaces it
-    same(SafetyFilter(sys, [cbf], ctrl, fast=fast).filter(x, t, u_nominal=u_policy), want)
+    bare, with_ctrl = SafetyFilter(sys, [cbf], fast=fast), SafetyFilter(sys, [cbf], ctrl, fast=fast)
+    for _ in range(3):  # under "auto", the third call runs the generated code
+        same(bare.filter(x, t, u_nominal=u_policy), want)
+        torch.testing.assert_close(bare(x, t, u_nominal=u_policy), want.u, atol=1e-9, rtol=1e-9)
+        same(with_ctrl.filter(x, t, u_nominal=u_policy), want)  # with a controller, u_nominal replaces it
     assert not torch.allclose(want.u, SafetyFilter(sys, [cbf], ctrl, fast=False)(x, t))  # it did replace it
     if fast == "auto":
-        assert "nominal input k given" in bare.describe()
+        assert bare._step.active and "nominal input k given" in bare.describe()
+        assert with_ctrl._step._kernels[True].torch_controller  # the kernel with k as an input ran
 
 
 @pytest.mark.parametrize("fast", [False, "auto"])
