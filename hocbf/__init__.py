@@ -5,8 +5,8 @@ from .barrier import Barrier
 from .chain import HOCBF, detect_relative_degree
 from .class_k import ClassK, Cubic, FunctionClassK, Linear, Power
 from .controller import Controller
-from .errors import (CheckpointError, ConfigError, HocbfError, InfeasibleError, LogError, NonFiniteError,
-                     RelativeDegreeError, ShapeError, UnknownPluginError)
+from .errors import (CastWarning, CheckpointError, ConfigError, HocbfError, InfeasibleError, LogError, NonFiniteError,
+                     RelativeDegreeError, ShapeError, UnknownPluginError, UserCodeError)
 from .goal import BoxGoal
 from .jet import Jet
 from .qp import INFEASIBLE, OPTIMAL, QPBackend, QPProblem, QPResult
@@ -32,10 +32,10 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'hocbf' has no attribute {name!r}")
 
 __all__ = [
-    "Barrier", "BoxGoal", "CheckpointError", "ClassK", "ConfigError", "Controller", "Cubic", "FilterResult",
+    "Barrier", "BoxGoal", "CastWarning", "CheckpointError", "ClassK", "ConfigError", "Controller", "Cubic", "FilterResult",
     "FunctionClassK", "HOCBF", "HocbfError", "INFEASIBLE", "InfeasibleError", "Jet", "Linear", "LogError",
     "NonFiniteError", "OPTIMAL", "Power", "QPBackend", "QPProblem", "QPResult", "RelativeDegreeError",
     "Remainder", "ResidualModel", "SafetyFilter", "ShapeError", "System", "Trajectory", "UnknownPluginError",
-    "ZeroResidual", "detect_relative_degree", "make", "make_barrier", "make_controller", "make_solver",
+    "UserCodeError", "ZeroResidual", "detect_relative_degree", "make", "make_barrier", "make_controller", "make_solver",
     "make_system", "plugins", "register", "rk4_step", "simulate", *_LEARNING,
 ]

@@ -12,7 +12,7 @@ from torch import Tensor
 
 from .chain import HOCBF
 from .compiled import DEFAULT_ACCELERATOR, CompiledStep, FusedRollout, accelerator
-from .controller import Controller
+from .controller import Controller, as_controller
 from .errors import ConfigError, ShapeError
 from .qp import QPBackend, QPProblem, QPResult
 from .residual import ResidualModel
@@ -77,11 +77,14 @@ class SafetyFilter:
             if not isinstance(cbf, HOCBF):
                 raise ConfigError(f"SafetyFilter takes HOCBF objects (e.g. HOCBF.exponential(barrier, system, K)), "
                                   f"got {type(cbf).__name__}")
-            if cbf.system.control_dim != system.control_dim:
-                raise ConfigError(f"{cbf} has control_dim {cbf.system.control_dim}, the system {system.control_dim}")
+            if cbf.system.control_dim != system.control_dim or cbf.system.state_dim != system.state_dim:
+                raise ConfigError(f"{cbf} is built on {cbf.system.name} (state_dim {cbf.system.state_dim}, control_dim "
+                                  f"{cbf.system.control_dim}), the filter's system {system.name} has state_dim "
+                                  f"{system.state_dim}, control_dim {system.control_dim}: build the HOCBF on the "
+                                  "filter's system")
         if fast not in (True, False, "auto") or (fast != "auto" and not isinstance(fast, bool)):
             raise ConfigError(f"SafetyFilter fast must be 'auto', True or False, got {fast!r}")
-        self.controller = controller
+        self.controller = None if controller is None else as_controller(controller)
         self.solver: QPBackend
         self.solver, self.solver_reason = choose_solver(solver, policy, len(self.cbfs), system.control_dim,
                                                         system.control_bounds is not None)

@@ -9,10 +9,6 @@ ROOT = Path(__file__).resolve().parents[1] / "hocbf"
 FACADE = "hocbf"
 #: the generated-code layer: above the core, which reaches it only through hocbf.compiled
 FAST_PATH = "hocbf.fastpath"
-#: the cycles inside hocbf/study/ that the schema branch removes; removed when the schema branch merges
-KNOWN_STUDY_CYCLES: set[frozenset[str]] = {
-    frozenset({"hocbf.study.config", "hocbf.study.methods", "hocbf.study.scene", "hocbf.study.sampler"}),
-}
 
 
 def module_name(path: Path) -> str:
@@ -107,8 +103,7 @@ def test_the_walker_sees_function_level_imports(tmp_path) -> None:
 
 def test_no_import_cycle_in_hocbf() -> None:
     found = set(cycles(import_graph()))
-    new = found - KNOWN_STUDY_CYCLES
-    assert not new, "import cycles in hocbf/: " + "; ".join(" <-> ".join(sorted(c)) for c in new)
+    assert not found, "import cycles in hocbf/: " + "; ".join(" <-> ".join(sorted(c)) for c in found)
 
 
 def test_the_core_never_imports_the_fast_path() -> None:
