@@ -8,6 +8,10 @@ from pathlib import Path
 
 from .errors import ConfigError, HocbfError
 
+#: the help's description (plain text, no markup)
+DESCRIPTION = ("Safety filters with learned high-order control barrier functions: run a study file, plot its "
+               "figures, fit residuals to a robot log, list the plugins, or start a study for a new system.")
+
 
 def _run(args: argparse.Namespace) -> int:
     from .study import Study, format_table
@@ -27,6 +31,11 @@ def _run(args: argparse.Namespace) -> int:
     print(f"{study.config.name}: {len(study.cells)} cell(s) x {len(study.config.evaluation.methods)} method(s) "
           f"-> {out / 'results.csv'}")
     print(format_table(table))
+    if not args.no_plot and len(table):
+        from .study.plots import plot_run
+
+        written = plot_run(out, formats=("png",))
+        print(f"figures: {out / 'figures'} ({len(written)} PNG; PDF too: hocbf plot {out})")
     return 0
 
 
@@ -48,6 +57,10 @@ def _plot(args: argparse.Namespace) -> int:
     from .study.plots import plot_run
 
     written = plot_run(Path(args.out), formats=tuple(args.format))
+    if args.animate:
+        from .study.animate import animate_run
+
+        written += animate_run(Path(args.out))
     for path in written:
         print(path)
     return 0
@@ -71,12 +84,45 @@ def _fit(args: argparse.Namespace) -> int:
                    control=args.control, run=args.run, epochs=args.epochs)
     print(f"{len(scene.cbfs)} residual(s) ({', '.join(s.label for s in config.barriers_of(scene.cell))}, "
           f"orders={training.orders}) -> {path}")
+    print(fit_usage(args.study, args.cell, path))
+    return 0
+
+
+def fit_usage(study: str, cell: str | None, checkpoint: Path) -> str:
+    """The Python that drives the nominal filter of ``study`` with the residuals ``hocbf fit`` wrote."""
+    pick = f"[c for c in config.cells if c.name == {cell!r}][0]" if cell else "config.cells[0]"
+    return f"""use it (Python):
+    from hocbf.learning import load_residuals
+    from hocbf.study import load_study
+    from hocbf.study.scene import build_scene
+
+    config = load_study({str(study)!r})
+    scene = build_scene(config, {pick})
+    safety = scene.nominal_filter.with_residuals(load_residuals({str(checkpoint)!r}, scene.cbfs))
+    # safety(x, t) -> the filtered control u: (B, m) for states x: (B, n), times t: (B,)"""
+
+
+def _new_study(args: argparse.Namespace) -> int:
+    from .study.template import study_template
+
+    text = study_template(args.system)
+    if args.out is None:
+        sys.stdout.write(text)
+        return 0
+    out = Path(args.out)
+    if out.exists() and not args.force:
+        raise ConfigError(f"{out} exists; pick another path or add --force to replace it")
+    out.write_text(text)
+    print(f"{out}: a study of {args.system!r}; try it with: hocbf run {out} --quick")
     return 0
 
 
 def parser() -> argparse.ArgumentParser:
     """The argument parser of ``hocbf``."""
-    p = argparse.ArgumentParser(prog="hocbf", description=__doc__)
+    from . import __version__
+
+    p = argparse.ArgumentParser(prog="hocbf", description=DESCRIPTION)
+    p.add_argument("--version", action="version", version=f"hocbf {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
     run = sub.add_parser("run", help="run a study file (TOML); prints the results table")
@@ -95,7 +141,9 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--ray-gpus-per-task", type=float, metavar="GPUS",
                      help="ray: GPUs each cell's task holds, fractions share one (default 0)")
     run.add_argument("--quick", action="store_true", help="a small smoke version of the study (seconds)")
-    run.add_argument("--no-progress", action="store_true", help="no progress bars")
+    run.add_argument("--no-progress", action="store_true",
+                     help="no progress output (without a terminal it is one plain line per finished cell)")
+    run.add_argument("--no-plot", action="store_true", help="skip the PNG figures drawn at the end")
     run.set_defaults(func=_run)
 
     plug = sub.add_parser("plugins", help="every registered plugin per group, with where it comes from")
@@ -104,6 +152,8 @@ def parser() -> argparse.ArgumentParser:
     plot = sub.add_parser("plot", help="figures (PNG + PDF) of a finished run into OUT/figures")
     plot.add_argument("out", help="the run's output folder (holds results.parquet)")
     plot.add_argument("--format", nargs="+", default=["png", "pdf"], help="file formats (default: png pdf)")
+    plot.add_argument("--animate", action="store_true",
+                      help="also a GIF per cell: one rollout per method, the obstacles moving (figures/*.gif)")
     plot.set_defaults(func=_plot)
 
     fit = sub.add_parser("fit", help="learn residuals from a logged robot run (CSV), with a study file's "
@@ -119,7 +169,24 @@ def parser() -> argparse.ArgumentParser:
     fit.add_argument("--run", default="run", help="the column of recording ids, if any (default: run)")
     fit.add_argument("--epochs", type=int, help="passes over the log (default: the study's epochs x rounds)")
     fit.set_defaults(func=_fit)
+
+    new = sub.add_parser("new-study", help="print (or write) a commented study file for a registered system")
+    new.add_argument("--system", required=True, help="a systems plugin, e.g. unicycle (see: hocbf plugins)")
+    new.add_argument("--out", help="write the file here instead of printing it")
+    new.add_argument("--force", action="store_true", help="replace --out if it exists")
+    new.set_defaults(func=_new_study)
     return p
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null, so that flushing it at exit raises no second BrokenPipeError."""
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -133,6 +200,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"hocbf {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # `hocbf plugins | head`: the reader left; say nothing more
+        _silence_stdout()
+        return 141
 
 
 if __name__ == "__main__":

@@ -38,11 +38,18 @@ def atomic_write(path: Path, write: Callable[[Any], None], binary: bool = True) 
     try:
         with os.fdopen(fd, "wb" if binary else "w") as fh:
             write(fh)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600: give the file the mode open() would
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def prepare_folder(out: Path) -> None:
@@ -124,12 +131,15 @@ def reproducible(table: pd.DataFrame) -> pd.DataFrame:
 
 
 def format_table(table: pd.DataFrame) -> str:
-    """The results table as text (the main columns; rates as fractions)."""
+    """The results table as text (the main columns; rates as percentages, as the figures print them;
+    ``-`` where a value does not apply, e.g. ``goal_rate`` of a study without ``[goal]``)."""
+    from .style import percent
+
     cols = [c for c in SHOWN_COLUMNS if c in table.columns]
     shown = table[cols].copy()
     for col in ("safe_rate", "safe_rate_tol", "goal_rate"):
         if col in shown:
-            shown[col] = shown[col].map(lambda v: f"{v:.0%}" if pd.notna(v) else "")
+            shown[col] = shown[col].map(lambda v: percent(float(v)) if pd.notna(v) else "-")
     for col in ("train_seconds", "eval_seconds"):
         if col in shown:
             shown[col] = shown[col].map(lambda v: f"{v:.1f}" if pd.notna(v) else "")

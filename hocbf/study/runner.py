@@ -14,7 +14,6 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import torch
-from tqdm.auto import tqdm
 
 from ..errors import ConfigError
 from ..simulate import Trajectory, simulate
@@ -22,6 +21,7 @@ from . import results
 from .config import Cell, StudyConfig, load_study
 from .executors import Executor, make_executor
 from .methods import METHODS, Training
+from .progress import progress_bar
 from .scene import Scene, build_scene
 from .training import Trained, train, train_config
 
@@ -81,7 +81,7 @@ def summarize(scene: Scene, method: str, traj: Trajectory, trained: Trained | No
         "unsafe": int((~safe).sum()),
         "safe_rate": float(safe.double().mean()),
         "safe_rate_tol": float(tol.double().mean()),
-        "goal_rate": float(traj.reached_goal.double().mean()),
+        "goal_rate": float(traj.reached_goal.double().mean()) if scene.goal is not None else float("nan"),
         "min_h": float(min_h.min()),
         "median_min_h": float(min_h.quantile(0.5)),
         "qp_infeasible": int((traj.infeasible > 0).sum()),
@@ -110,8 +110,7 @@ def run_cell(config: StudyConfig, cell: Cell, progress: bool = False) -> CellOut
         scene = build_scene(config, cell)
         methods = [METHODS[m] for m in config.evaluation.methods]
         trainings: list[Training] = list(dict.fromkeys(m.training for m in methods if m.training is not None))
-        bar = tqdm(total=len(trainings) + len(methods), desc=cell.name, leave=False, disable=not progress,
-                   position=1, unit="rollout")
+        bar = progress_bar(len(trainings) + len(methods), cell.name, "rollout", progress, inner=True)
         trained: dict[Training, Trained] = {}
         for training in trainings:
             bar.set_postfix_str(f"train orders={training.orders}")
@@ -182,8 +181,7 @@ class Study:
         out = Path(out) if out is not None else self.default_out()
         done = self._prepare(out, resume)
         todo = [c for c in self.cells if c.name not in done]
-        bar = tqdm(total=len(self.cells), initial=len(self.cells) - len(todo), desc=self.config.name,
-                   disable=not progress, unit="cell", position=0)
+        bar = progress_bar(len(self.cells), self.config.name, "cell", progress, initial=len(self.cells) - len(todo))
         outcomes = executor.run(run_cell, self.config, todo, progress)
         try:
             for outcome in outcomes:
