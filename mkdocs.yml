@@ -10,6 +10,16 @@ markdown_extensions:
   - toc: {permalink: true}
   - pymdownx.superfences
   - pymdownx.arithmatex: {generic: true}
+extra_javascript:
+  - javascripts/mathjax-config.js
+  - assets/mathjax/tex-mml-chtml.js   # copied from the django-static-mathjax package by docs/hooks/mathjax.py
+extra_css:
+  - stylesheets/extra.css
+hooks:
+  - docs/hooks/mathjax.py
+exclude_docs: |
+  hooks/
+  *.py
 plugins:
   - search
   - mkdocstrings:

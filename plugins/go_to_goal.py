@@ -15,12 +15,25 @@ def wrap(angle: Tensor) -> Tensor:
     return torch.remainder(angle + math.pi, 2 * math.pi) - math.pi
 
 
+def system_param(controller: str, system: System, name: str, made_for: str) -> float:
+    """``system.<name>`` as a float, or a `ConfigError` that says which system ``controller`` is made for."""
+    try:
+        return float(getattr(system, name))
+    except (AttributeError, TypeError, ValueError):
+        params = sorted(getattr(system, "params", {}) or {})
+        raise ConfigError(
+            f"controller {controller!r} reads the {made_for} parameter {name!r}, which "
+            f"{type(system).__name__} (params {params}) lacks: pass system= a {made_for}, or write a "
+            "Controller plugin for this system (docs/plugins.md, 'Write a controller')") from None
+
+
 class HeadingController(Controller):
     """``ω = (L/r)·k·wrap(atan2(gy − y, gx − x) − θ)`` from the (nominal) unicycle's ``r`` and ``L``."""
 
     def __init__(self, system: System, goal: Sequence[float] = (2.5, 2.5), k: float = 0.5) -> None:
         self.goal = torch.as_tensor(goal, dtype=torch.float64)
-        self.gain = float(system.L) / float(system.r) * float(k)
+        L, r = (system_param("heading", system, p, "unicycle") for p in ("L", "r"))
+        self.gain = L / r * float(k)
 
     def __call__(self, x: Tensor, t: Tensor) -> Tensor:
         goal = self.goal.to(x)
@@ -33,7 +46,8 @@ class PDController(Controller):
 
     def __init__(self, system: System, goal: Sequence[float] = (2.5, 2.5), kp: float = 0.5, kd: float = 1.0) -> None:
         self.goal = torch.as_tensor(goal, dtype=torch.float64)
-        self.mass, self.kp, self.kd = float(system.mass), float(kp), float(kd)
+        self.mass = system_param("pd", system, "mass", "double integrator")
+        self.kp, self.kd = float(kp), float(kd)
 
     def __call__(self, x: Tensor, t: Tensor) -> Tensor:
         return self.mass * (self.kp * (self.goal.to(x) - x[:, :2]) - self.kd * x[:, 2:])
