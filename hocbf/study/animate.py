@@ -18,7 +18,7 @@ from .plots import (Arrays, _limits, _plane, cell_slugs, h_starts, load_run, obs
 from .scene import build_system  # noqa: E402
 
 #: at most this many frames per GIF (rollouts are subsampled), shown at FPS
-FRAMES, FPS = 60, 10
+FRAMES, FPS, DPI = 50, 10, 80
 
 
 def animate_cell(config: StudyConfig, cell: Cell, arrays: Arrays, path: Path) -> Path:
@@ -30,10 +30,9 @@ def animate_cell(config: StudyConfig, cell: Cell, arrays: Arrays, path: Path) ->
     t = next(iter(arrays.values()))["t"]
     last = max(int(arrays[m]["steps"][i]) for m in methods)
     ks = np.unique(np.linspace(0, last, min(FRAMES, last + 1)).round().astype(int))
-    gx, gy, fields, _ = obstacle_fields(config, cell, xlim, ylim, [float(t[k]) for k in ks], n=90)
+    gx, gy, fields, _ = obstacle_fields(config, cell, xlim, ylim, [float(t[k]) for k in ks], n=200)
     with st.figure_style():
-        fig, ax = plt.subplots(figsize=(5.6, 5.6 * (ylim[1] - ylim[0]) / (xlim[1] - xlim[0]) + 0.6),
-                               layout="constrained")
+        fig, ax = plt.subplots(figsize=(5.6, 5.6 * (ylim[1] - ylim[0]) / (xlim[1] - xlim[0]) + 0.6))
         ax.set_xlim(*xlim), ax.set_ylim(*ylim), ax.set_aspect("equal")
         ax.set_xlabel(st.state_label(system, plane[0])), ax.set_ylabel(st.state_label(system, plane[1]))
         if config.goal is not None:
@@ -45,14 +44,17 @@ def animate_cell(config: StudyConfig, cell: Cell, arrays: Arrays, path: Path) ->
             trails[m], = ax.plot([], [], color=s["color"], ls=s["ls"], lw=1.6, label=m)
             robots[m], = ax.plot([], [], marker=s["marker"], color=s["color"], mec="k", ms=7, ls="")
         ax.legend(loc="upper left", title="method (one start)")
-        state = {"obstacle": None}
+        rgba = np.array(matplotlib.colors.to_rgba(st.OBSTACLE, 0.8))
+
+        def mask(h: np.ndarray) -> np.ndarray:  # the obstacle (h < 0) as an RGBA image: one cheap artist
+            return (h < 0)[..., None] * rgba
+
+        obstacle = ax.imshow(mask(fields[0]), extent=(*xlim, *ylim), origin="lower", interpolation="bilinear",
+                             zorder=0, aspect="equal")
 
         def draw(frame: int):
             k = ks[frame]
-            if state["obstacle"] is not None:
-                state["obstacle"].remove()
-            state["obstacle"] = ax.contourf(gx, gy, fields[frame], levels=[-np.inf, 0.0], colors=[st.OBSTACLE],
-                                            alpha=0.8, zorder=0)
+            obstacle.set_data(mask(fields[frame]))
             for m in methods:
                 a = arrays[m]
                 j = min(k, int(a["steps"][i]))
@@ -60,11 +62,12 @@ def animate_cell(config: StudyConfig, cell: Cell, arrays: Arrays, path: Path) ->
                 trails[m].set_data(xy[:, 0], xy[:, 1])
                 robots[m].set_data([xy[-1, 0]], [xy[-1, 1]])
             ax.set_title(f"{config.name} — {cell.name}: start {i}, t = {float(t[k]):.1f}")
-            return [*trails.values(), *robots.values()]
+            return [obstacle, *trails.values(), *robots.values()]
 
+        fig.tight_layout()  # once: a layout engine would re-run on every frame
         anim = FuncAnimation(fig, draw, frames=len(ks), blit=False)
         path.parent.mkdir(parents=True, exist_ok=True)
-        anim.save(path, writer=PillowWriter(fps=FPS))
+        anim.save(path, writer=PillowWriter(fps=FPS), dpi=DPI)
         plt.close(fig)
     return path
 
