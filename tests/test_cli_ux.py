@@ -115,14 +115,12 @@ def test_fit_prints_python_that_uses_its_checkpoint(tmp_path, capsys):
     x0 = scene.train_sampler(3, torch.Generator().manual_seed(0))
     with torch.no_grad():
         traj = simulate(scene.real, scene.nominal_filter, x0, 0.2, 40, check_start=False)
-    frames = []
-    for i in range(3):
-        frame = pd.DataFrame(traj.x[i, :-1].numpy(), columns=["x0", "x1", "x2"])
-        frame.insert(0, "t", traj.t[:-1].numpy())
-        frame["u0"], frame["run"] = traj.u[i, :, 0].numpy(), i
-        frames.append(frame)
+    B, T = traj.x.shape[0], traj.x.shape[1] - 1  # one recording per start, the columns hocbf fit reads
+    states = traj.x[:, :-1].reshape(B * T, 3).numpy()
     log = tmp_path / "log.csv"
-    pd.concat(frames).to_csv(log, index=False)
+    pd.DataFrame({"run": torch.arange(B).repeat_interleave(T).numpy(), "t": traj.t[:-1].repeat(B).numpy(),
+                  **{f"x{j}": states[:, j] for j in range(3)}, "u0": traj.u[..., 0].reshape(-1).numpy()}
+                 ).to_csv(log, index=False)
     out = tmp_path / "res.pt"
     assert main(["fit", str(log), "--study", str(STUDIES / "experiment3.toml"), "--out", str(out),
                  "--epochs", "1"]) == 0
