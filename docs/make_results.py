@@ -73,7 +73,8 @@ def results_blocks(keys: list[str], runs: Path, run: bool) -> dict[str, str]:
         table = study_run(name, runs, run)
         blocks[key] = results_table(table)
         for fig in plot_run(runs / name, formats=("png",)):
-            shutil.copyfile(fig, DOCS / "img" / f"{name}-{fig.name}")
+            if fig.name.startswith(("trajectories-", "h-")):
+                shutil.copyfile(fig, DOCS / "img" / f"{name}-{fig.name}")
     return blocks
 
 

@@ -232,11 +232,12 @@ def plot_trajectories(config: StudyConfig, cell: Cell, arrays: Arrays, path: Pat
             ax.set_ylabel(st.state_label(system, plane[1]))
         for ax in list(axes.flat)[len(methods):]:
             ax.axis("off")
-        fig.suptitle(f"{config.name} — {cell.name}: {arrays[methods[0]]['x'].shape[0]} starts per method")
+        n = arrays[methods[0]]["x"].shape[0]
+        note = (f"\n{outside} of the {n * len(methods)} rollouts leave the plotted window ([plot] xlim, ylim)"
+                if outside else "")
+        fig.suptitle(f"{config.name} — {cell.name}: {n} starts per method{note}")
         fig.legend(handles=_scene_legend(config, times, moving, any_violation), loc="outside lower center",
                    ncol=min(3, 8), frameon=False)
-        if outside:
-            fig.text(0.01, 0.0, f"{outside} rollout(s) leave the plotted window ([plot] xlim/ylim)", fontsize=8)
         return _save(fig, path, formats)
 
 
@@ -297,6 +298,7 @@ def plot_h(config: StudyConfig, cell: Cell, arrays: Arrays, path: Path,
             ax.yaxis.set_major_locator(FixedLocator(_symlog_ticks(lo, hi)))
             ax.yaxis.set_minor_locator(NullLocator())
             ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+            ax.set_ylim(1.4 * lo if lo < -LINTHRESH else -1.4 * LINTHRESH, 1.6 * hi)
         axes[0, 0].set_ylabel("h(x(t), t) = min over barriers")
         note = f"; {', '.join(missing)}: h not recorded" if missing else ""
         fig.suptitle(f"{config.name} — {cell.name}: h along starts unsafe under nominal (X: first h < 0){note}")
