@@ -1,19 +1,29 @@
-"""The safety-filter QP: problem, result, infeasibility policy and the `QPBackend` interface.
+"""The safety-filter QP: problem, result, infeasibility policies and the `QPBackend` interface.
 
 Every backend solves, for each state ``i`` of a batch,
 
-    u* = argmin ½‖u − k‖²  s.t.  A u >= b,  lb <= u <= ub
+    u* = argmin ½‖u − k‖²  s.t.  A u >= b,  lb <= u <= ub.
 
-and, under the ``slack`` policy, when that QP is infeasible, the relaxed problem
+Where that QP is infeasible, the policy decides (the box stays hard under every policy). With
+``A_n, b_n`` the rows divided by ``‖a_j‖`` (a zero row kept as it is), so that a violation
+``s_j = max(0, b_n,j − a_n,j·u)`` is a distance in the units of ``u`` and units cancel:
 
-    argmin ½‖u − k‖² + ½ρ‖s‖²  s.t.  A u + s >= b,  s >= 0,  lb <= u <= ub
+- ``least-violation`` (default), a lexicographic QP: stage 1 ``min ½‖s‖²`` over ``(u, s)`` with
+  ``A_n u + s >= b_n``, ``s >= 0``, the box; stage 2 ``min ½‖u − k‖²`` with the violations held at
+  their stage-1 optimum. Stage 1 is solved as the strictly convex relaxed QP below with
+  ``ρ = 1/LV_EPS`` (``LV_EPS = 1e-8``, dimensionless), stage 2 as a hard QP.
+- ``slack``: ``min ½‖u − k‖² + ½ρ‖s‖²`` with ``A_n u + s >= b_n``, ``s >= 0``, the box; ``ρ`` is
+  dimensionless (on the raw rows, the weight of row ``j`` is ``ρ/‖a_j‖²`` in units of 1/[b]²·[u]²).
+- ``raise``: an `InfeasibleError`.
 
-(the box stays hard). Status codes are per state: `OPTIMAL` or `INFEASIBLE`.
+Status codes per state: `OPTIMAL` (the hard QP's minimiser), `RELAXED` (the hard QP is infeasible,
+the policy's solution is returned), `INFEASIBLE` (the hard QP is infeasible and no solution is
+returned: the ``raise`` policy, or a kernel that reports it).
 """
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import torch
@@ -22,10 +32,15 @@ from torch import Tensor
 from .errors import ConfigError, InfeasibleError
 
 OPTIMAL = 0
-INFEASIBLE = 1
+RELAXED = 1
+INFEASIBLE = 2
 
-Policy = Literal["slack", "raise"]
-POLICIES = ("slack", "raise")
+Policy = Literal["least-violation", "slack", "raise"]
+POLICIES = ("least-violation", "slack", "raise")
+#: stage 1 of ``least-violation`` weighs ½‖u − k‖² by this against ½‖s‖² (dimensionless)
+LV_EPS = 1e-8
+#: stage 2 relaxes the stage-1 violations by this, relative, so that rounding keeps it feasible
+STAGE2_TOL = 1e-12
 
 
 @dataclass
@@ -53,32 +68,48 @@ class QPProblem:
 
 @dataclass
 class QPResult:
-    """Solutions ``u: (B, m)``, ``status: (B,)`` int (OPTIMAL/INFEASIBLE) and ``slack: (B, q)``."""
+    """``u: (B, m)``, ``status: (B,)`` int (OPTIMAL/RELAXED/INFEASIBLE), ``violation: (B, q) = max(0, b − A u)`` (0 where OPTIMAL)."""
 
     u: Tensor
     status: Tensor
-    slack: Tensor | None = None
+    violation: Tensor | None = None
+
+    @property
+    def slack(self) -> Tensor | None:
+        """The violation of each row, ``(B, q)`` (the slack of the relaxed QP, in the units of ``b``)."""
+        return self.violation
 
     @property
     def infeasible(self) -> int:
-        """How many states of the batch had an infeasible QP."""
-        return int((self.status == INFEASIBLE).sum())
+        """How many states of the batch had an infeasible hard QP (RELAXED or INFEASIBLE)."""
+        return int((self.status != OPTIMAL).sum())
+
+
+def row_norms(A: Tensor) -> Tensor:
+    """``‖a_j‖`` per row, ``(B, q)``; 1 for a zero row."""
+    norm = torch.linalg.vector_norm(A, dim=-1)
+    return torch.where(norm > 0, norm, torch.ones_like(norm))
+
+
+def violation(problem: QPProblem, u: Tensor) -> Tensor:
+    """``max(0, b − A u)``, ``(B, q)``."""
+    return (problem.b.to(u) - (problem.A.to(u) @ u[..., None])[..., 0]).clamp_min(0.0)
 
 
 class QPBackend(ABC):
-    """Solves a batch of safety-filter QPs; returns ``u`` and a status per state.
+    """Solves a batch of safety-filter QPs; returns ``u``, a status and the violations per state.
 
     Args:
-        policy: what to apply when a QP is infeasible: ``"slack"`` (the relaxed QP above)
-            or ``"raise"`` (an `InfeasibleError`).
-        slack_weight: the penalty ``ρ`` of the relaxed QP.
+        policy: what to apply when a QP is infeasible: ``"least-violation"``, ``"slack"`` or
+            ``"raise"`` (see the module docstring).
+        slack_weight: the dimensionless penalty ``ρ`` of the ``slack`` policy.
     """
 
     name: str = "qp"
     #: the most constraints (rows of A) this backend accepts; None for any number
     max_constraints: int | None = None
 
-    def __init__(self, policy: Policy = "slack", slack_weight: float = 1e6) -> None:
+    def __init__(self, policy: Policy = "least-violation", slack_weight: float = 1e6) -> None:
         if policy not in POLICIES:
             raise ConfigError(f"QP policy {policy!r} is not one of {POLICIES}")
         if not slack_weight > 0:
@@ -87,26 +118,54 @@ class QPBackend(ABC):
         self.slack_weight = float(slack_weight)
 
     def __call__(self, problem: QPProblem) -> QPResult:
-        """Check the problem, solve it, apply the infeasibility policy."""
+        """Check the problem, solve it on unit-normal rows, apply the infeasibility policy."""
         q = problem.num_constraints
         if self.max_constraints is not None and q > self.max_constraints:
             raise ConfigError(
                 f"QP backend {self.name!r} takes at most {self.max_constraints} constraint(s), "
-                f"got {q}; use solver='piqp', 'daqp' or 'qpsolvers' for several barriers"
+                f"got {q}; use solver='active-set', 'daqp', 'piqp' or 'qpsolvers' for several rows"
             )
-        result = self.solve(problem)
+        norm = row_norms(problem.A)
+        unit = replace(problem, A=problem.A / norm[..., None], b=problem.b / norm.to(problem.b))
+        if self.policy == "slack":
+            result = self.solve(unit, self.slack_weight)
+        else:
+            result = self.least_violation(unit)
         if self.policy == "raise" and result.infeasible:
-            bad = torch.nonzero(result.status == INFEASIBLE).flatten()[:10].tolist()
+            bad = torch.nonzero(result.status != OPTIMAL).flatten()[:10].tolist()
             raise InfeasibleError(
                 f"{result.infeasible} of {problem.batch} safety-filter QPs are infeasible "
                 f"(states {bad}{'...' if result.infeasible > 10 else ''}); "
-                "policy='slack' applies a relaxed QP instead"
+                "policy='least-violation' or 'slack' returns a relaxed solution instead"
             )
-        return result
+        status = torch.where(result.status == OPTIMAL, OPTIMAL, RELAXED).to(torch.int64)
+        # an optimal u meets its rows to rounding: its violation is 0
+        viol = torch.where((status == OPTIMAL)[:, None], 0.0, violation(problem, result.u))
+        return QPResult(u=result.u, status=status, violation=viol)
+
+    def least_violation(self, problem: QPProblem) -> QPResult:
+        """Both stages on unit-normal rows: ``u: (B, m)``, ``status: (B,)`` (stage 1's, where infeasible)."""
+        first = self.solve(problem, 1.0 / LV_EPS)
+        bad = torch.nonzero(first.status != OPTIMAL).flatten()
+        if not bad.numel():
+            return first
+        u1 = first.u[bad]
+        A, b = problem.A[bad].to(u1), problem.b[bad].to(u1)
+        reached = (A @ u1[..., None])[..., 0]
+        scale = 1 + u1.abs().amax(-1, keepdim=True)
+        held = torch.minimum(b, reached) - STAGE2_TOL * (scale + b.abs())
+        pick = lambda t: None if t is None else t.expand_as(problem.u_nom)[bad]  # noqa: E731
+        second = self.solve(QPProblem(problem.u_nom[bad], A, held, pick(problem.lb), pick(problem.ub)),
+                            self.slack_weight)
+        ok = (second.status == OPTIMAL)[:, None]
+        u = first.u.clone()
+        u[bad] = torch.where(ok, second.u.to(u1), u1)
+        return QPResult(u=u, status=first.status, violation=None)
 
     @abstractmethod
-    def solve(self, problem: QPProblem) -> QPResult:
-        """Solve every QP of the batch (hard first; the relaxed one where infeasible)."""
+    def solve(self, problem: QPProblem, slack_weight: float | None = None) -> QPResult:
+        """Every QP of the batch: the hard one, else the relaxed one of weight ``slack_weight``
+        (``self.slack_weight`` if None) on the rows as given; status `OPTIMAL` or `RELAXED`."""
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}(policy={self.policy!r})"

@@ -1,63 +1,61 @@
-"""Exact, batched solution of the safety-filter QP with a few constraints, by active-set enumeration."""
+"""Exact, batched solution of the safety-filter QP by a dual active set (Goldfarb–Idnani) in torch."""
 from __future__ import annotations
-
-from functools import lru_cache
-from itertools import combinations, product
 
 import torch
 from torch import Tensor
-from torch.nn.functional import one_hot
 
 from hocbf.errors import ConfigError
-from hocbf.qp import INFEASIBLE, OPTIMAL, QPBackend, QPProblem, QPResult
+from hocbf.qp import OPTIMAL, RELAXED, QPBackend, QPProblem, QPResult
 
-#: the most candidate active sets accepted (the relaxed QP has 3^m 2^q of them with a box)
-MAX_CANDIDATES = 1 << 16
-#: about the most tensor entries one batched pass over the candidates allocates
-CHUNK_ENTRIES = 1 << 22
-
-#: candidate active sets of one size: held rows ``(C, r)``, faces ``(C, m)`` (−1 lb, 0 free, +1 ub)
-Group = tuple[Tensor, Tensor]
+#: a violation below this, relative to the problem's scale, counts as none
+TOL = 1e-12
+#: a row with less than sin² = DEP of itself outside the span of the active rows is dependent on them
+DEP = 1e-14
 
 
 class ActiveSetQP(QPBackend):
-    """Solves every candidate active set of every state at once; meant for ``m <= 3``, ``q <= 6``.
+    """The Goldfarb–Idnani dual active set, vectorized across states with masks.
 
-    A candidate puts each control component free, at ``lb`` or at ``ub`` and holds a set ``W``
-    of constraint rows with equality. With ``F`` the free components and ``u₀`` equal to ``k``
-    on them and to the bound elsewhere, its KKT system is
-    ``(A_WF A_WFᵀ + I/ρ) λ = b_W − A_W u₀``, ``u_F = k_F + A_WFᵀλ`` (``1/ρ = 0`` in the hard
-    QP; ``s_W = λ/ρ`` in the relaxed one). The candidate that is primal and dual feasible is
-    the unique KKT point; a hard QP without one is infeasible. Candidates whose rows are
-    (nearly) linearly dependent are skipped: an independent subset has the same KKT point.
-    The result is differentiable in torch (for a fixed active set).
+    ``min ½‖x − x₀‖² s.t. C x >= d`` (rows, then box faces, as rows of ``C``): from ``x = x₀``, add
+    the most violated row ``p``; step along ``z`` (``c_p`` projected off the active rows) while the
+    multipliers ``λ − t r`` (``r = G_W⁻¹ N_Wᵀ c_p``) stay >= 0, dropping a row whose multiplier
+    reaches 0; a step unbounded in both is a proof of infeasibility. Every state of the batch takes
+    one step per pass; the active set found is then solved once more with autograd, so the result
+    is differentiable (for a fixed active set). The relaxed QP of ``slack`` (and stage 1 of
+    ``least-violation``) is the same algorithm in ``(u, √ρ s)``. Works on any device.
     """
 
     name = "active-set"
 
-    def solve(self, problem: QPProblem) -> QPResult:
-        """``u: (B, m)``, ``status: (B,)``, ``slack: (B, q)``."""
+    def solve(self, problem: QPProblem, slack_weight: float | None = None) -> QPResult:
+        """``u: (B, m)``, ``status: (B,)``."""
         k = problem.u_nom
         A, b = problem.A.to(k), problem.b.to(k)
-        (_, q, m), box = A.shape, problem.lb is not None or problem.ub is not None
-        count = 3**m * 2**q if box else 2**q
-        if count > MAX_CANDIDATES:
-            raise ConfigError(
-                f"QP backend 'active-set' would enumerate {count} active sets for m={m} controls "
-                f"and q={q} constraints (at most {MAX_CANDIDATES}); use solver='daqp' or 'piqp'"
-            )
+        (B, q, m) = A.shape
         lb, ub = _bound(problem.lb, k, -torch.inf), _bound(problem.ub, k, torch.inf)
-        u, slack, ok = _solve(k, A, b, lb, ub, _candidates(m, q, box, False, k.device), 0.0)
+        eye = torch.eye(m, dtype=k.dtype, device=k.device).expand(B, m, m)
+        C = torch.cat([A, eye, -eye], 1)
+        d = torch.cat([b, lb, -ub], 1)
+        valid = torch.isfinite(d)
+        u, ok = _dual_active_set(C, d, k, valid)
         bad = torch.nonzero(~ok).flatten()
         if bad.numel():
-            # in float64 whatever the dtype: with ρ = 1e6, the relaxed KKT systems are too
-            # ill-conditioned for float32
-            data = [t[bad].double() for t in (k, A, b, lb, ub)]
-            groups = _candidates(m, q, box, True, k.device)
-            u_bad, s_bad, _ = _solve(*data, groups, 1.0 / self.slack_weight)
-            u[bad], slack[bad] = u_bad.to(k), s_bad.to(k)
-        status = torch.where(ok, OPTIMAL, INFEASIBLE).to(torch.int64)
-        return QPResult(u=torch.minimum(torch.maximum(u, lb), ub), status=status, slack=slack)
+            w = (slack_weight or self.slack_weight) ** -0.5
+            n = len(bad)
+            I_q = torch.eye(q, dtype=k.dtype, device=k.device).expand(n, q, q)
+            Z = lambda r, c: torch.zeros(n, r, c, dtype=k.dtype, device=k.device)  # noqa: E731
+            C_r = torch.cat([torch.cat([A[bad], w * I_q], 2), torch.cat([Z(q, m), I_q], 2),
+                             torch.cat([eye[bad], Z(m, q)], 2), torch.cat([-eye[bad], Z(m, q)], 2)], 1)
+            d_r = torch.cat([b[bad], torch.zeros_like(b[bad]), lb[bad], -ub[bad]], 1)
+            x0 = torch.cat([k[bad], torch.zeros_like(b[bad])], 1)
+            x, relaxed = _dual_active_set(C_r, d_r, x0, torch.isfinite(d_r))
+            if not bool(relaxed.all()):
+                raise ConfigError("active-set found no solution of a relaxed QP, which always has one; "
+                                  "check the box (lb <= ub) or use solver='daqp'")
+            u = u.clone()
+            u[bad] = x[:, :m]
+        status = torch.where(ok, OPTIMAL, RELAXED).to(torch.int64)
+        return QPResult(u=torch.minimum(torch.maximum(u, lb), ub), status=status)
 
 
 def _bound(bound: Tensor | None, like: Tensor, fill: float) -> Tensor:
@@ -67,123 +65,82 @@ def _bound(bound: Tensor | None, like: Tensor, fill: float) -> Tensor:
     return bound.to(like).expand_as(like)
 
 
-@lru_cache(maxsize=64)
-def _candidates(m: int, q: int, box: bool, relaxed: bool, device: torch.device) -> tuple[Group, ...]:
-    """The candidate active sets, grouped by the number of held rows, fewest first.
-
-    The hard QP holds at most as many rows as there are free components (more are linearly
-    dependent); the relaxed QP any number: its rows ``[A_j, e_j]`` in ``(u, s)`` are independent.
-    """
-    groups: dict[int, tuple[list[tuple[int, ...]], list[tuple[int, ...]]]] = {}
-    for side in product((-1, 0, 1) if box else (0,), repeat=m):
-        for r in range(q + 1 if relaxed else min(q, side.count(0)) + 1):
-            rows, sides = groups.setdefault(r, ([], []))
-            for held in combinations(range(q), r):
-                rows.append(held)
-                sides.append(side)
-    return tuple(
-        (
-            torch.tensor(rows, dtype=torch.long, device=device).reshape(len(rows), r),
-            torch.tensor(sides, dtype=torch.int8, device=device),
-        )
-        for r, (rows, sides) in sorted(groups.items())
-    )
+def _dual_active_set(C: Tensor, d: Tensor, x0: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+    """``argmin ½‖x − x₀‖² s.t. C x >= d`` on the ``valid: (B, c)`` rows: ``x: (B, n)``, ``feasible: (B,)``."""
+    with torch.no_grad():
+        active, feasible = _search(C.detach(), d.detach(), x0.detach(), valid)
+    # the KKT system of the active set found, with autograd: x = x₀ + N_Wᵀλ, G_W λ = d_W − N_W x₀
+    x, lam = _kkt(C, d, x0, active, x0)
+    x, _ = _kkt(C, d, x0, active, x, lam)  # one step of iterative refinement
+    return x, feasible
 
 
-def _solve(
-    k: Tensor, A: Tensor, b: Tensor, lb: Tensor, ub: Tensor, groups: tuple[Group, ...], inv_rho: float
-) -> tuple[Tensor, Tensor, Tensor]:
-    """The KKT point per state: ``u: (B, m)``, ``s: (B, q)``, ``found: (B,)``.
-
-    A state leaves once a candidate meets the KKT conditions to ``tol``: the true KKT point
-    meets them to rounding, a wrong candidate not.
-    """
-    (B, q, m), eps = A.shape, torch.finfo(k.dtype).eps
-    finite = [t.nan_to_num(0.0, 0.0, 0.0) for t in (lb, ub)]
-    tol = max(1e-9, 64 * eps) * (1 + torch.cat([k, A.flatten(1), b, *finite], 1).abs().amax(1))
-    u, s = k.new_zeros(B, m), k.new_zeros(B, q)
-    best = torch.full_like(tol, torch.inf)
-    todo = torch.arange(B, device=k.device)
-    for rows, side in groups:
-        C, r = rows.shape
-        chunk = max(1, CHUNK_ENTRIES // (C * (r * (2 * m + 2 * r + 1) + 6 * m + 2 * q)))
-        for at in todo.split(chunk):
-            u_c, s_c, residual = _best(k[at], A[at], b[at], lb[at], ub[at], rows, side, inv_rho)
-            better = residual < best[at]
-            u[at] = torch.where(better[:, None], u_c, u[at])
-            s[at] = torch.where(better[:, None], s_c, s[at])
-            best[at] = torch.minimum(residual, best[at])
-        todo = todo[best[todo] > tol[todo]]
-    return u, s, best <= tol
+def _kkt(C: Tensor, d: Tensor, x0: Tensor, active: Tensor, x: Tensor, lam: Tensor | None = None
+         ) -> tuple[Tensor, Tensor]:
+    """From ``x``, the point and multipliers of the equality-constrained QP on ``active: (B, c)``."""
+    Cw = C * active[..., None]
+    G = Cw @ Cw.mT + torch.diag_embed((~active).to(C))
+    res = torch.where(active, d.nan_to_num(0.0, 0.0, 0.0) - (C @ x[..., None])[..., 0], 0.0)
+    step = torch.linalg.solve(G, res[..., None])[..., 0]
+    lam = step if lam is None else lam + step
+    return x + (Cw.mT @ step[..., None])[..., 0], lam
 
 
-def _best(
-    k: Tensor, A: Tensor, b: Tensor, lb: Tensor, ub: Tensor, rows: Tensor, side: Tensor, inv_rho: float
-) -> tuple[Tensor, Tensor, Tensor]:
-    """Per state, the candidate of least KKT residual: ``u: (B, m)``, ``s: (B, q)``, ``(B,)``."""
-    (B, q, m), r = A.shape, rows.shape[1]
-    free, at_lb, at_ub = side == 0, side == -1, side == 1  # (C, m)
-    held = one_hot(rows, q).to(k)  # (C, r, q)
-    A_W = held @ A[:, None]  # (B, C, r, m)
-    b_W = (held @ b[:, None, :, None])[..., 0]  # (B, C, r)
-    bound = torch.where(at_lb, lb[:, None], torch.where(at_ub, ub[:, None], 0.0))  # (B, C, m)
-    valid = torch.isfinite(bound).all(-1)  # no face at an infinite bound
-    u0 = torch.where(free, k[:, None], bound.nan_to_num(0.0, 0.0, 0.0))
-    A_WF = A_W * free[:, None, :]
-    M = A_WF @ A_WF.mT + inv_rho * torch.eye(r, dtype=k.dtype, device=k.device)
-    degenerate = max(1e-10, 100 * torch.finfo(k.dtype).eps) if inv_rho == 0 else 0.0
-
-    def control(lam: Tensor) -> tuple[Tensor, Tensor]:
-        """``u`` of the candidate and ``k + A_Wᵀλ``, both ``(B, C, m)``."""
-        v = k[:, None] + (A_W.mT @ lam[..., None])[..., 0]
-        return torch.where(free, v, u0), v
-
-    # from λ = 0, then one step of iterative refinement: M squares the condition of A_WF
-    lam = torch.zeros_like(b_W)
-    for _ in range(2):
-        u, _ = control(lam)
-        step, regular = _solve_spd(M, b_W - (A_W @ u[..., None])[..., 0] - inv_rho * lam, degenerate)
-        lam = lam + step
-    valid &= regular
-    u, v = control(lam)
-    s = inv_rho * (lam[..., None, :] @ held)[..., 0, :]  # (B, C, q)
-    # the KKT residual: negative multipliers (of rows, then of box faces), then violations
-    residual = torch.cat(
-        [
-            -lam,
-            torch.where(at_ub, ub[:, None] - v, torch.where(at_lb, v - lb[:, None], 0.0)),
-            b[:, None] - (A[:, None] @ u[..., None])[..., 0] - s,
-            lb[:, None] - u,
-            u - ub[:, None],
-            torch.zeros_like(u[..., :1]),
-        ],
-        -1,
-    ).amax(-1)
-    best, pick = torch.where(valid, residual, torch.inf).min(1)
-    at = torch.arange(B, device=k.device)
-    return u[at, pick], s[at, pick], best
-
-
-def _solve_spd(M: Tensor, rhs: Tensor, degenerate: float) -> tuple[Tensor, Tensor]:
-    """Solve ``M x = rhs`` for positive semidefinite ``M: (..., r, r)`` by unpivoted elimination.
-
-    Elementwise over the batch, much faster than LAPACK for tiny ``r``. Also returns whether
-    every pivot exceeds ``degenerate`` times its diagonal entry ``(...)``: for a Gram matrix,
-    that ratio is sin² of the angle between a row and the span of the rows before it.
-    """
-    r = M.shape[-1]
-    ok = torch.ones(M.shape[:-2], dtype=torch.bool, device=M.device)
-    aug = [torch.cat([M[..., i, :], rhs[..., i, None]], -1) for i in range(r)]
-    for j in range(r):
-        pivot = aug[j][..., j]
-        good = pivot > degenerate * M[..., j, j]
-        ok &= good
-        aug[j] = aug[j] / torch.where(good, pivot, 1.0)[..., None]
-        for i in range(j + 1, r):
-            aug[i] = aug[i] - aug[i][..., j, None] * aug[j]
-    x: dict[int, Tensor] = {}
-    for j in reversed(range(r)):
-        x[j] = aug[j][..., r]
-        for i in range(j + 1, r):
-            x[j] = x[j] - aug[j][..., i] * x[i]
-    return (torch.stack([x[j] for j in range(r)], -1) if r else rhs), ok
+def _search(C: Tensor, d: Tensor, x0: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
+    """The active set ``(B, c)`` of the optimum and feasibility ``(B,)``; every state steps each pass."""
+    (B, nc, n), dev = C.shape, C.device
+    norm = torch.linalg.vector_norm(C, dim=-1)  # (B, c)
+    d = torch.where(valid, d, 0.0)
+    unit = norm > 0
+    safe_norm = torch.where(unit, norm, 1.0)
+    scale = torch.cat([x0.abs(), torch.where(unit, d.abs() / safe_norm, 0.0)], 1).amax(1)
+    tol = TOL * (1 + scale)
+    # a zero row 0 >= d > 0 is infeasible whatever x
+    feasible = ~(valid & ~unit & (d > tol[:, None])).any(1)
+    candidate = valid & unit
+    x, active = x0.clone(), torch.zeros(B, nc, dtype=torch.bool, device=dev)
+    lam, lp = torch.zeros(B, nc, dtype=C.dtype, device=dev), torch.zeros(B, dtype=C.dtype, device=dev)
+    p = torch.full((B,), -1, dtype=torch.long, device=dev)
+    run = feasible.clone()
+    Gram, rows = C @ C.mT, torch.arange(B, device=dev)
+    for _ in range(8 * (n + nc) + 16):
+        # states without a row to add pick the most violated one, or are done
+        s = ((C * x[:, None]).sum(-1) - d) / safe_norm
+        worst, j = torch.where(candidate & ~active, s, torch.inf).min(1)
+        new = run & (p < 0)
+        p = torch.where(new & (worst < -tol), j, p)
+        lp = torch.where(new, 0.0, lp)
+        run &= p >= 0
+        if not bool(run.any()):
+            return active, feasible
+        pi = p.clamp_min(0)
+        cp = C[rows, pi]  # (B, n)
+        act = active & run[:, None]
+        G = torch.where(act[:, :, None] & act[:, None, :], Gram, 0.0) + torch.diag_embed((~act).to(C))
+        LU = torch.linalg.lu_factor(G)
+        r = torch.linalg.lu_solve(*LU, torch.where(act, (C * cp[:, None]).sum(-1), 0.0)[..., None])[..., 0]
+        z = cp - (C * r[..., None]).sum(1)
+        r = r + torch.linalg.lu_solve(*LU, torch.where(act, (C * z[:, None]).sum(-1), 0.0)[..., None])[..., 0]
+        z = cp - (C * r[..., None]).sum(1)
+        zz = (z * z).sum(1)
+        sp = (cp * x).sum(1) - d[rows, pi]
+        primal = zz > DEP * norm[rows, pi] ** 2
+        t2 = torch.where(primal, (-sp / torch.where(primal, zz, 1.0)).clamp_min(0.0), torch.inf)
+        ratio = torch.where(act & (r > 0), lam / torch.where(r > 0, r, 1.0), torch.inf)
+        t1, l = ratio.min(1)
+        dead = run & ~torch.isfinite(t1) & ~torch.isfinite(t2)
+        feasible &= ~dead
+        run &= ~dead
+        t = torch.where(run, torch.minimum(t1, t2), 0.0)
+        x = x + torch.where(primal, t, 0.0)[:, None] * z
+        lam = torch.where(act, lam - t[:, None] * r, lam)
+        lp = lp + t
+        full = run & (t2 <= t1)
+        partial = run & ~full
+        # full step: p joins with multiplier lp; partial: row l leaves (its multiplier is 0 now)
+        join = full[:, None] & (torch.arange(nc, device=dev) == pi[:, None])
+        leave = partial[:, None] & (torch.arange(nc, device=dev) == l[:, None])
+        active = (active | join) & ~leave
+        lam = torch.where(join, lp[:, None], torch.where(leave, 0.0, lam))
+        p = torch.where(full, -1, p)
+    raise ConfigError("active-set hit its iteration limit; use solver='daqp'")

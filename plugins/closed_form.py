@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from hocbf.qp import INFEASIBLE, OPTIMAL, QPBackend, QPProblem, QPResult
+from hocbf.qp import OPTIMAL, RELAXED, QPBackend, QPProblem, QPResult
 
 #: relative tolerance of the feasibility test ``max over the box of a·u >= b``
 REL_TOL = 1e-12
@@ -16,29 +16,52 @@ class ClosedFormQP(QPBackend):
     The minimiser is ``u(λ) = clip(k + λa, lb, ub)`` for the smallest ``λ >= 0`` with
     ``φ(λ) = a·u(λ) = b`` (``λ = 0`` when ``φ(0) >= b``); ``φ`` is piecewise linear and
     non-decreasing, with a breakpoint wherever a component of ``k + λa`` meets a bound.
-    Where the QP is infeasible, ``λ`` solves ``φ(λ) + λ/ρ = b`` instead: the KKT condition
-    of the relaxed QP, with slack ``s = λ/ρ``.
+    Where the QP is infeasible, ``λ`` solves ``φ(λ) + λ/ρ = b`` under ``slack`` (the KKT condition
+    of the relaxed QP, with slack ``s = λ/ρ``); ``least-violation`` is exact: the box corner that
+    maximizes ``a·u`` on the nonzero ``a_i``, ``clip(k)`` on the others.
     """
 
     name = "closed-form"
     max_constraints = 1
 
-    def solve(self, problem: QPProblem) -> QPResult:
-        """``u: (B, m)``, ``status: (B,)``, ``slack: (B, 1)``."""
-        k = problem.u_nom
-        a, b = problem.A[:, 0, :], problem.b[:, 0]
-        lb = _bound(problem.lb, k, -torch.inf)
-        ub = _bound(problem.ub, k, torch.inf)
-        # the best corner of the box for a·u; zeroing the bound (not the product) where
-        # a_i = 0 avoids 0·inf
-        corner = torch.where(a > 0, ub, lb).masked_fill(a == 0, 0.0)
-        best = (a * corner).sum(-1)
-        feasible = best >= b - REL_TOL * torch.maximum(b.abs(), best.abs()).clamp_min(1.0)
-        inv_rho = (~feasible).to(k.dtype) / self.slack_weight
+    def solve(self, problem: QPProblem, slack_weight: float | None = None) -> QPResult:
+        """``u: (B, m)``, ``status: (B,)``."""
+        k, a, b, lb, ub = _data(problem)
+        _, feasible = _best(a, b, lb, ub)
+        inv_rho = (~feasible).to(k.dtype) / (slack_weight or self.slack_weight)
         lam = _multiplier(k, a, b, lb, ub, inv_rho)
         u = torch.minimum(torch.maximum(k + lam[:, None] * a, lb), ub)
-        status = torch.where(feasible, OPTIMAL, INFEASIBLE).to(torch.int64)
-        return QPResult(u=u, status=status, slack=(lam * inv_rho)[:, None])
+        return QPResult(u=u, status=_status(feasible))
+
+    def least_violation(self, problem: QPProblem) -> QPResult:
+        """Exact: where ``max a·u < b`` on the box, the corner on the nonzero ``a_i`` and ``clip(k)`` elsewhere."""
+        k, a, b, lb, ub = _data(problem)
+        _, feasible = _best(a, b, lb, ub)
+        lam = _multiplier(k, a, b, lb, ub, torch.zeros_like(b))
+        u = torch.minimum(torch.maximum(k + lam[:, None] * a, lb), ub)
+        corner = torch.where(a > 0, ub, lb)
+        # a nonzero a_i with an infinite bound makes max a·u infinite: always feasible there
+        u = torch.where(feasible[:, None] | (a == 0), u, corner)
+        return QPResult(u=u, status=_status(feasible))
+
+
+def _data(problem: QPProblem) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """``k, a: (B, m)``, ``b: (B,)``, ``lb, ub: (B, m)``."""
+    k = problem.u_nom
+    lb, ub = _bound(problem.lb, k, -torch.inf), _bound(problem.ub, k, torch.inf)
+    return k, problem.A[:, 0, :].to(k), problem.b[:, 0].to(k), lb, ub
+
+
+def _best(a: Tensor, b: Tensor, lb: Tensor, ub: Tensor) -> tuple[Tensor, Tensor]:
+    """``max a·u`` over the box and whether it reaches ``b`` (to `REL_TOL`), both ``(B,)``."""
+    # zeroing the bound (not the product) where a_i = 0 avoids 0·inf
+    corner = torch.where(a > 0, ub, lb).masked_fill(a == 0, 0.0)
+    best = (a * corner).sum(-1)
+    return best, best >= b - REL_TOL * torch.maximum(b.abs(), best.abs()).clamp_min(1.0)
+
+
+def _status(feasible: Tensor) -> Tensor:
+    return torch.where(feasible, OPTIMAL, RELAXED).to(torch.int64)
 
 
 def _bound(bound: Tensor | None, like: Tensor, fill: float) -> Tensor:

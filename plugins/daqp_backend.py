@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from hocbf.errors import ConfigError
-from hocbf.qp import INFEASIBLE, OPTIMAL, Policy, QPBackend, QPProblem, QPResult
+from hocbf.qp import OPTIMAL, RELAXED, Policy, QPBackend, QPProblem, QPResult
 
 from ._numpy_qp import as_array, bound_array
 
@@ -32,7 +32,7 @@ class DaqpQP(QPBackend):
 
     name = "daqp"
 
-    def __init__(self, policy: Policy = "slack", slack_weight: float = 1e6, **settings: Any) -> None:
+    def __init__(self, policy: Policy = "least-violation", slack_weight: float = 1e6, **settings: Any) -> None:
         super().__init__(policy, slack_weight)
         known = set(daqp.Model().settings)
         unknown = sorted(set(settings) - known)
@@ -41,8 +41,9 @@ class DaqpQP(QPBackend):
         self.settings = {**DEFAULT_SETTINGS, **settings}
         self._models: dict[Key, daqp.Model] = {}
 
-    def solve(self, problem: QPProblem) -> QPResult:
-        """``u: (B, m)``, ``status: (B,)``, ``slack: (B, q)``."""
+    def solve(self, problem: QPProblem, slack_weight: float | None = None) -> QPResult:
+        """``u: (B, m)``, ``status: (B,)``."""
+        rho = slack_weight or self.slack_weight
         k, A, b = as_array(problem.u_nom), as_array(problem.A), as_array(problem.b)
         (B, q, m), box = A.shape, problem.lb is not None or problem.ub is not None
         lb, ub = bound_array(problem.lb, k, -np.inf), bound_array(problem.ub, k, np.inf)
@@ -50,17 +51,17 @@ class DaqpQP(QPBackend):
         # DAQP's bounds: first the simple bounds (on the first variables), then the rows
         lower = np.concatenate([lb, b], 1) if box else b
         upper = np.concatenate([ub, free], 1) if box else free
-        u, slack = np.empty((B, m)), np.zeros((B, q))
+        u = np.empty((B, m))
         status = np.full(B, OPTIMAL, dtype=np.int64)
         H = np.eye(m)
         for i in range(B):
             x, solved = self._solve_one(("hard", m, q, box), H, -k[i], A[i], upper[i], lower[i])
-            u[i], status[i] = x, OPTIMAL if solved else INFEASIBLE
-        bad = np.flatnonzero(status == INFEASIBLE)
+            u[i], status[i] = x, OPTIMAL if solved else RELAXED
+        bad = np.flatnonzero(status == RELAXED)
         if bad.size:
             # the relaxed QP in x = [u, s]: the box and s >= 0 as simple bounds, then b <= A u + s
             n = bad.size
-            H = np.diag(np.r_[np.ones(m), np.full(q, self.slack_weight)])
+            H = np.diag(np.r_[np.ones(m), np.full(q, rho)])
             f = np.concatenate([-k[bad], np.zeros((n, q))], 1)
             A_relaxed = np.concatenate([A[bad], np.broadcast_to(np.eye(q), (n, q, q))], 2)
             lower = np.concatenate([lb[bad], np.zeros((n, q)), b[bad]], 1)
@@ -72,12 +73,11 @@ class DaqpQP(QPBackend):
                         f"DAQP did not solve the relaxed QP of state {i}, which always has a "
                         "solution; raise its iter_limit or use solver='piqp'"
                     )
-                u[i], slack[i] = x[:m], np.maximum(x[m:], 0.0)
+                u[i] = x[:m]
         like = problem.u_nom
         return QPResult(
             u=torch.from_numpy(u).to(like),
             status=torch.from_numpy(status).to(like.device),
-            slack=torch.from_numpy(slack).to(like),
         )
 
     def _solve_one(

@@ -8,7 +8,7 @@ import piqp
 import torch
 
 from hocbf.errors import ConfigError
-from hocbf.qp import INFEASIBLE, OPTIMAL, Policy, QPBackend, QPProblem, QPResult
+from hocbf.qp import OPTIMAL, RELAXED, Policy, QPBackend, QPProblem, QPResult
 
 from ._numpy_qp import as_array, bound_array
 
@@ -35,7 +35,7 @@ class PiqpQP(QPBackend):
 
     name = "piqp"
 
-    def __init__(self, policy: Policy = "slack", slack_weight: float = 1e6, **settings: Any) -> None:
+    def __init__(self, policy: Policy = "least-violation", slack_weight: float = 1e6, **settings: Any) -> None:
         super().__init__(policy, slack_weight)
         known = {n for n in dir(piqp.DenseSolver().settings) if not n.startswith("_")}
         unknown = sorted(set(settings) - known)
@@ -44,8 +44,9 @@ class PiqpQP(QPBackend):
         self.settings = {**DEFAULT_SETTINGS, **settings}
         self._solvers: dict[Key, piqp.DenseSolver] = {}
 
-    def solve(self, problem: QPProblem) -> QPResult:
-        """``u: (B, m)``, ``status: (B,)``, ``slack: (B, q)``."""
+    def solve(self, problem: QPProblem, slack_weight: float | None = None) -> QPResult:
+        """``u: (B, m)``, ``status: (B,)``."""
+        rho = slack_weight or self.slack_weight
         k, A, b = as_array(problem.u_nom), as_array(problem.A), as_array(problem.b)
         (B, q, m), box = A.shape, problem.lb is not None or problem.ub is not None
         lb, ub = bound_array(problem.lb, k, -np.inf), bound_array(problem.ub, k, np.inf)
@@ -53,18 +54,18 @@ class PiqpQP(QPBackend):
         # row like a cubic chain's far from the obstacle (|b| ~ 1e7), and it then fails a feasible QP
         w = 1.0 / np.maximum(1.0, np.maximum(np.abs(A).max(-1, initial=0.0), np.abs(b)))  # (B, q)
         A, b = A * w[..., None], b * w
-        u, slack = np.empty((B, m)), np.zeros((B, q))
+        u = np.empty((B, m))
         status = np.full(B, OPTIMAL, dtype=np.int64)
         P, G = np.eye(m), _fortran(A)
         for i in range(B):
             bounds = {"x_l": lb[i], "x_u": ub[i]} if box else {}
             x, solved = self._solve_one(("hard", m, q, box), P, c=-k[i], G=G[i], h_l=b[i], **bounds)
-            u[i], status[i] = x, OPTIMAL if solved else INFEASIBLE
-        bad = np.flatnonzero(status == INFEASIBLE)
+            u[i], status[i] = x, OPTIMAL if solved else RELAXED
+        bad = np.flatnonzero(status == RELAXED)
         if bad.size:
             # the relaxed QP in x = [u, s]: A u + s >= b, s >= 0 (PIQP may not converge without it)
             n = bad.size
-            P = np.diag(np.r_[np.ones(m), np.full(q, self.slack_weight)])
+            P = np.diag(np.r_[np.ones(m), np.full(q, rho)])
             c = np.concatenate([-k[bad], np.zeros((n, q))], 1)
             G = _fortran(np.concatenate([A[bad], w[bad][:, :, None] * np.eye(q)], 2))  # w (A u + s) >= w b
             x_l = np.concatenate([lb[bad], np.zeros((n, q))], 1)
@@ -78,12 +79,11 @@ class PiqpQP(QPBackend):
                         f"PIQP did not solve the relaxed QP of state {i}, which always has a "
                         "solution; raise its max_iter, loosen eps_abs/eps_rel, or use solver='daqp'"
                     )
-                u[i], slack[i] = x[:m], np.maximum(x[m:], 0.0)
+                u[i] = x[:m]
         like = problem.u_nom
         return QPResult(
             u=torch.from_numpy(u).to(like),
             status=torch.from_numpy(status).to(like.device),
-            slack=torch.from_numpy(slack).to(like),
         )
 
     def _solve_one(self, key: Key, P: np.ndarray, **data: np.ndarray) -> tuple[np.ndarray, bool]:

@@ -9,7 +9,7 @@ import torch
 from torch import Tensor
 
 from hocbf.errors import ConfigError
-from hocbf.qp import INFEASIBLE, OPTIMAL, Policy, QPBackend, QPProblem, QPResult
+from hocbf.qp import OPTIMAL, RELAXED, Policy, QPBackend, QPProblem, QPResult
 
 from ._numpy_qp import as_array
 
@@ -30,7 +30,7 @@ class QpsolversQP(QPBackend):
     def __init__(
         self,
         solver: str = "piqp",
-        policy: Policy = "slack",
+        policy: Policy = "least-violation",
         slack_weight: float = 1e6,
         **solver_options: Any,
     ) -> None:
@@ -43,24 +43,25 @@ class QpsolversQP(QPBackend):
         self.solver = solver
         self.solver_options = solver_options
 
-    def solve(self, problem: QPProblem) -> QPResult:
-        """``u: (B, m)``, ``status: (B,)``, ``slack: (B, q)``."""
+    def solve(self, problem: QPProblem, slack_weight: float | None = None) -> QPResult:
+        """``u: (B, m)``, ``status: (B,)``."""
+        rho = slack_weight or self.slack_weight
         k, A, b = as_array(problem.u_nom), as_array(problem.A), as_array(problem.b)
         lb, ub = _bound(problem.lb, k), _bound(problem.ub, k)
         B, q, m = A.shape
-        u, slack = np.empty((B, m)), np.zeros((B, q))
+        u = np.empty((B, m))
         status = np.full(B, OPTIMAL, dtype=np.int64)
         for i in range(B):
             lb_i, ub_i = _row(lb, i), _row(ub, i)
             x = self._solve_qp(np.eye(m), -k[i], -A[i], -b[i], lb_i, ub_i)
             if x is None or _violation(x, A[i], b[i], lb_i, ub_i) > VIOLATION_TOL:
-                status[i] = INFEASIBLE
+                status[i] = RELAXED
             else:
                 u[i] = x
         # the relaxed QP in x = [u, s]: A u + s >= b, s >= 0; the box goes into G too, so that
         # no solver sees an infinite bound
-        P = np.diag(np.r_[np.ones(m), np.full(q, self.slack_weight)])
-        for i in np.flatnonzero(status == INFEASIBLE):
+        P = np.diag(np.r_[np.ones(m), np.full(q, rho)])
+        for i in np.flatnonzero(status == RELAXED):
             G, h = [-np.hstack([A[i], np.eye(q)]), -np.eye(q, m + q, m)], [-b[i], np.zeros(q)]
             for bound, sign in ((_row(lb, i), -1.0), (_row(ub, i), 1.0)):
                 if bound is not None:
@@ -73,12 +74,11 @@ class QpsolversQP(QPBackend):
                     f"qpsolvers' {self.solver!r} found no solution of the relaxed QP of state {i}, "
                     "which always has one; try another solver or other solver_options"
                 )
-            u[i], slack[i] = x[:m], np.maximum(x[m:], 0.0)
+            u[i] = x[:m]
         like = problem.u_nom
         return QPResult(
             u=torch.from_numpy(u).to(like),
             status=torch.from_numpy(status).to(like.device),
-            slack=torch.from_numpy(slack).to(like),
         )
 
     def _solve_qp(

@@ -6,7 +6,7 @@ import torch
 from torch import Tensor
 
 from hocbf.errors import ConfigError, InfeasibleError
-from hocbf.qp import INFEASIBLE, OPTIMAL, QPBackend, QPProblem, QPResult
+from hocbf.qp import OPTIMAL, RELAXED, QPBackend, QPProblem, QPResult
 from hocbf_plugins.active_set import ActiveSetQP
 from hocbf_plugins.closed_form import ClosedFormQP
 from hocbf_plugins.daqp_backend import DaqpQP
@@ -142,7 +142,7 @@ def test_infeasible_states_are_reported_and_relaxed_alike(case) -> None:
     results = [backend(problem) for backend in backends]
     for backend, result in zip(backends, results):
         assert result.infeasible == int(bad.sum()), backend
-        assert torch.equal(result.status, torch.where(bad, INFEASIBLE, OPTIMAL))
+        assert torch.equal(result.status, torch.where(bad, RELAXED, OPTIMAL))
         assert (result.slack[~bad] == 0).all() and (result.slack[bad].amax(1) > 0).all()
         _assert_feasible(problem, result)
         # the box stays hard in the relaxed QP
@@ -156,7 +156,7 @@ def test_relaxed_zero_constraint_without_box_keeps_the_nominal_control() -> None
     problem = QPProblem(u_nom=k, A=A, b=b)
     for backend in _all():
         result = backend(problem)
-        assert result.status.tolist() == [INFEASIBLE], backend
+        assert result.status.tolist() == [RELAXED], backend
         torch.testing.assert_close(result.u, k, atol=1e-7, rtol=0)
         torch.testing.assert_close(result.slack, problem.b, atol=1e-7, rtol=0)
 
@@ -180,9 +180,11 @@ def test_closed_form_refuses_two_constraints() -> None:
         ClosedFormQP()(_feasible(4, 2, 2, True, seed=0))
 
 
-def test_active_set_refuses_too_many_candidates() -> None:
-    with pytest.raises(ConfigError, match="daqp"):
-        ActiveSetQP()(_feasible(2, 5, 10, True, seed=0))
+def test_active_set_takes_many_rows_and_controls() -> None:
+    problem = _feasible(50, 5, 10, True, seed=0)
+    result = ActiveSetQP()(problem)
+    assert result.infeasible == 0
+    _assert_same(result, DaqpQP()(problem), 1e-8)
 
 
 @pytest.mark.parametrize("cls", [ClosedFormQP, ActiveSetQP, DaqpQP, PiqpQP, QpsolversQP])

@@ -9,7 +9,7 @@
 for ``min ½‖u − k‖²  s.t.  A u >= b,  lb <= u <= ub`` with ``m <= HOCBF_QP_MAXM = 8`` controls and
 ``q <= HOCBF_QP_MAXQ = 16`` rows. ``A`` is ``(q, m)`` row-major, ``b: (q,)``, ``k, lb, ub: (m,)``
 (``±INFINITY`` for a missing bound; ``lb <= ub`` is assumed). It writes ``u: (m,)`` and the violation of
-each row ``viol: (q,) = max(0, b − A u)`` (in the units of ``b``) and returns the status of `hocbf.qp`:
+each row ``viol: (q,) = max(0, b − A u)`` (in the units of ``b``; 0 where OPTIMAL) and returns the status of `hocbf.qp`:
 
 - ``0`` OPTIMAL: the hard QP is feasible and ``u`` is its minimiser.
 - ``1`` RELAXED: the hard QP is infeasible; ``u`` follows ``policy``:
@@ -237,7 +237,7 @@ static int hocbf_dense_qp(int m, int q, const double *k, const double *A, const 
     for (int j = 0; j < q; ++j) {
         double v = b[j];
         for (int i = 0; i < m; ++i) v -= A[j * m + i] * u[i];
-        viol[j] = fmax(v, 0.0);
+        viol[j] = status == 0 ? 0.0 : fmax(v, 0.0);
     }
     return status;
 }
