@@ -108,6 +108,8 @@ class QPBackend(ABC):
     name: str = "qp"
     #: the most constraints (rows of A) this backend accepts; None for any number
     max_constraints: int | None = None
+    #: the weight ``ρ = 1/ε`` of stage 1 of ``least-violation`` (an interior-point solver needs less)
+    least_violation_weight: float = 1.0 / LV_EPS
 
     def __init__(self, policy: Policy = "least-violation", slack_weight: float = 1e6) -> None:
         if policy not in POLICIES:
@@ -145,7 +147,7 @@ class QPBackend(ABC):
 
     def least_violation(self, problem: QPProblem) -> QPResult:
         """Both stages on unit-normal rows: ``u: (B, m)``, ``status: (B,)`` (stage 1's, where infeasible)."""
-        first = self.solve(problem, 1.0 / LV_EPS)
+        first = self.solve(problem, self.least_violation_weight)
         bad = torch.nonzero(first.status != OPTIMAL).flatten()
         if not bad.numel():
             return first

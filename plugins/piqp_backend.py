@@ -1,6 +1,7 @@
 """The safety-filter QP solved state by state with PIQP's dense interior-point solver."""
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -35,6 +36,10 @@ class PiqpQP(QPBackend):
 
     name = "piqp"
 
+    #: stage 1 of least-violation exactly: ``P = diag(0, I)`` in ``(u, s)`` (PIQP takes a semidefinite P;
+    #: it does not converge on weight 1e8 with controls in newtons)
+    least_violation_weight = math.inf
+
     def __init__(self, policy: Policy = "least-violation", slack_weight: float = 1e6, **settings: Any) -> None:
         super().__init__(policy, slack_weight)
         known = {n for n in dir(piqp.DenseSolver().settings) if not n.startswith("_")}
@@ -50,6 +55,11 @@ class PiqpQP(QPBackend):
         k, A, b = as_array(problem.u_nom), as_array(problem.A), as_array(problem.b)
         (B, q, m), box = A.shape, problem.lb is not None or problem.ub is not None
         lb, ub = bound_array(problem.lb, k, -np.inf), bound_array(problem.ub, k, np.inf)
+        # u in units of S (the QP is homogeneous in k, b, lb, ub): PIQP's absolute tolerances cannot be
+        # met on controls in newtons
+        finite = lambda v: np.where(np.isfinite(v), np.abs(v), 0.0).max(-1, initial=0.0)  # noqa: E731
+        S = np.maximum.reduce([np.ones(B), finite(k), finite(lb), finite(ub)])[:, None]
+        k, b, lb, ub = k / S, b / S, lb / S, ub / S
         # rows scaled to entries <= 1 (same feasible set): PIQP's absolute tolerances cannot be met on a
         # row like a cubic chain's far from the obstacle (|b| ~ 1e7), and it then fails a feasible QP
         w = 1.0 / np.maximum(1.0, np.maximum(np.abs(A).max(-1, initial=0.0), np.abs(b)))  # (B, q)
@@ -63,16 +73,18 @@ class PiqpQP(QPBackend):
             u[i], status[i] = x, OPTIMAL if solved else RELAXED
         bad = np.flatnonzero(status == RELAXED)
         if bad.size:
-            # the relaxed QP in x = [u, s]: A u + s >= b, s >= 0 (PIQP may not converge without it)
+            # the relaxed QP in x = [u, √ρ s]: A u + s >= b, s >= 0, so that P = I (PIQP may not converge
+            # on diag(1, ρ)); ρ = inf: x = [u, s], P = diag(0, I), the pure violation
             n = bad.size
-            P = np.diag(np.r_[np.ones(m), np.full(q, rho)])
-            c = np.concatenate([-k[bad], np.zeros((n, q))], 1)
-            G = _fortran(np.concatenate([A[bad], w[bad][:, :, None] * np.eye(q)], 2))  # w (A u + s) >= w b
+            P = np.diag(np.r_[np.zeros(m), np.ones(q)]) if math.isinf(rho) else np.eye(m + q)
+            c = np.concatenate([np.zeros_like(k[bad]) if math.isinf(rho) else -k[bad], np.zeros((n, q))], 1)
+            root = 1.0 if math.isinf(rho) else np.sqrt(rho)
+            G = _fortran(np.concatenate([A[bad], w[bad][:, :, None] * np.eye(q) / root], 2))  # w (A u + s) >= w b
             x_l = np.concatenate([lb[bad], np.zeros((n, q))], 1)
             x_u = np.concatenate([ub[bad], np.full((n, q), np.inf)], 1)
             for j, i in enumerate(bad):
-                x, solved = self._solve_one(
-                    ("relaxed", m, q, True), P, c=c[j], G=G[j], h_l=b[i], x_l=x_l[j], x_u=x_u[j]
+                key = ("violation" if math.isinf(rho) else "relaxed", m, q, True)
+                x, solved = self._solve_one(key, P, c=c[j], G=G[j], h_l=b[i], x_l=x_l[j], x_u=x_u[j]
                 )
                 if not solved:
                     raise ConfigError(
@@ -82,7 +94,7 @@ class PiqpQP(QPBackend):
                 u[i] = x[:m]
         like = problem.u_nom
         return QPResult(
-            u=torch.from_numpy(u).to(like),
+            u=torch.from_numpy(u * S).to(like),
             status=torch.from_numpy(status).to(like.device),
         )
 

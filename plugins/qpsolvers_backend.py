@@ -1,6 +1,7 @@
 """The safety-filter QP solved state by state through `qpsolvers`, with any solver it wraps."""
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -60,7 +61,8 @@ class QpsolversQP(QPBackend):
                 u[i] = x
         # the relaxed QP in x = [u, s]: A u + s >= b, s >= 0; the box goes into G too, so that
         # no solver sees an infinite bound
-        P = np.diag(np.r_[np.ones(m), np.full(q, rho)])
+        pure = math.isinf(rho)  # stage 1 of least-violation: P = diag(0, I)
+        P = np.diag(np.r_[np.full(m, 0.0 if pure else 1.0), np.full(q, 1.0 if pure else rho)])
         for i in np.flatnonzero(status == RELAXED):
             G, h = [-np.hstack([A[i], np.eye(q)]), -np.eye(q, m + q, m)], [-b[i], np.zeros(q)]
             for bound, sign in ((_row(lb, i), -1.0), (_row(ub, i), 1.0)):
@@ -68,7 +70,7 @@ class QpsolversQP(QPBackend):
                     finite = np.isfinite(bound)
                     G.append(sign * np.eye(m, m + q)[finite])
                     h.append(sign * bound[finite])
-            x = self._solve_qp(P, np.r_[-k[i], np.zeros(q)], np.vstack(G), np.concatenate(h))
+            x = self._solve_qp(P, np.r_[0.0 * k[i] if pure else -k[i], np.zeros(q)], np.vstack(G), np.concatenate(h))
             if x is None:
                 raise ConfigError(
                     f"qpsolvers' {self.solver!r} found no solution of the relaxed QP of state {i}, "

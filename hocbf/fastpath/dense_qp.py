@@ -219,14 +219,11 @@ static int hocbf_dense_qp(int m, int q, const double *k, const double *A, const 
         } else {
             double ue[HOCBF_QP_MAXM];
             status = hocbf_dense_slack(m, q, k, An, bn, lb, ub, 1.0 / HOCBF_QP_LV_EPS, ue, s);
-            if (status == 0) {  /* stage 2: the violations of stage 1 held fixed (to rounding) */
-                double scale = 1.0;
-                for (int i = 0; i < m; ++i) scale = fmax(scale, fabs(ue[i]));
+            if (status == 0) {  /* stage 2: the violations of stage 1 held fixed (GI's tolerance absorbs rounding) */
                 for (int j = 0; j < q; ++j) {
                     double an = 0.0;
                     for (int i = 0; i < m; ++i) an += An[j * m + i] * ue[i];
-                    /* exactly what ue achieves, less a rounding margin */
-                    bn[j] = fmin(bn[j], an) - HOCBF_QP_TOL * (scale + fabs(bn[j]));
+                    bn[j] = fmin(bn[j], an);
                 }
                 if (hocbf_dense_hard(m, q, k, An, bn, lb, ub, u) != 0)
                     for (int i = 0; i < m; ++i) u[i] = ue[i];
@@ -234,6 +231,7 @@ static int hocbf_dense_qp(int m, int q, const double *k, const double *A, const 
         }
         if (status == 0) status = policy == HOCBF_QP_RAISE ? 2 : 1;
     }
+    for (int i = 0; i < m; ++i) u[i] = fmin(fmax(u[i], lb[i]), ub[i]);  /* the box to rounding */
     for (int j = 0; j < q; ++j) {
         double v = b[j];
         for (int i = 0; i < m; ++i) v -= A[j * m + i] * u[i];

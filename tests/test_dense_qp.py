@@ -1,0 +1,185 @@
+"""The C dense QP and the torch active set against quadprog; least-violation on cruise control in SI units."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from hocbf.fastpath import cbuild, dense_qp
+from hocbf.qp import OPTIMAL, RELAXED, QPProblem
+from hocbf_plugins.active_set import ActiveSetQP
+from hocbf_plugins.closed_form import ClosedFormQP
+from hocbf_plugins.daqp_backend import DaqpQP
+from hocbf_plugins.piqp_backend import PiqpQP
+
+quadprog = pytest.importorskip("quadprog")
+pytestmark = pytest.mark.skipif(cbuild.compiler() is None, reason="no C compiler")
+num = st.floats(-3.0, 3.0, allow_nan=False, allow_infinity=False).filter(lambda v: v == 0 or abs(v) >= 1e-2)
+
+
+def quadprog_solve(k, A, b, lb, ub) -> np.ndarray | None:
+    """``argmin ½‖u − k‖² s.t. A u >= b, lb <= u <= ub`` with quadprog, or None when it finds it infeasible."""
+    m = len(k)
+    C = np.vstack([A, np.eye(m), -np.eye(m)]).T
+    try:
+        return quadprog.solve_qp(np.eye(m), k, C, np.concatenate([b, lb, -ub]), 0)[0]
+    except ValueError:
+        return None
+
+
+@st.composite
+def problems(draw, infeasible: bool = False):
+    """Up to 16 rows and 8 controls with a box; some rows zero, duplicated or parallel to another."""
+    m, q = draw(st.integers(1, 8)), draw(st.integers(1, 16))
+    vec = lambda n: np.array(draw(st.lists(num, min_size=n, max_size=n)))  # noqa: E731
+    k, b = vec(m), vec(q)
+    A = np.stack([vec(m) for _ in range(q)])
+    for j in range(q):
+        kind = draw(st.sampled_from(["random"] * 4 + ["zero", "duplicate", "parallel"]))
+        i = draw(st.integers(0, q - 1))
+        if kind == "zero":
+            A[j] = 0.0
+            b[j] = -abs(b[j])  # 0 >= b <= 0: redundant
+        elif kind == "duplicate":
+            A[j], b[j] = A[i], b[i]
+        elif kind == "parallel":
+            c = draw(st.sampled_from([0.5, 2.0, -1.0, -3.0]))
+            A[j], b[j] = c * A[i], c * b[i] - (abs(c) * draw(st.floats(0.0, 1.0)) if c < 0 else 0.0)
+    half = np.array(draw(st.lists(st.floats(0.1, 2.0), min_size=m, max_size=m)))
+    if infeasible:  # a row asking for more than the box allows, or 0 >= b > 0
+        j = draw(st.integers(0, q - 1))
+        if draw(st.booleans()) or not A[j].any():
+            A[j], b[j] = 0.0, draw(st.floats(0.01, 3.0))
+        else:
+            b[j] = np.abs(A[j]) @ half + draw(st.floats(0.01, 3.0))
+    return k, A, b, -half, half
+
+
+def _c_and_torch(prob, policy="least-violation"):
+    """``(u, status, viol)`` of the C dense QP and of the torch active set, one state."""
+    k, A, b, lb, ub = (a[None] for a in prob)
+    u, status, viol = dense_qp.solve(k, A, b, lb, ub, policy)
+    res = ActiveSetQP(policy=policy)(QPProblem(*(torch.as_tensor(a) for a in (k, A, b, lb, ub))))
+    return (u[0], int(status[0]), viol[0]), (res.u[0].numpy(), int(res.status[0]), res.violation[0].numpy())
+
+
+@settings(max_examples=300, deadline=None)
+@given(problems())
+def test_dense_qp_and_active_set_equal_quadprog(prob):
+    k, A, b, lb, ub = prob
+    ref = quadprog_solve(*prob)
+    for u, status, viol in _c_and_torch(prob):
+        if ref is not None and (A @ ref - b).min() >= -1e-12:
+            assert status == OPTIMAL
+            np.testing.assert_allclose(u, ref, atol=1e-9 * (1 + np.abs(ref).max()), rtol=0)
+            assert (viol == 0).all()
+        elif ref is None:
+            # quadprog found it infeasible: so do we, unless u meets every row (quadprog's tolerance)
+            assert status == RELAXED or (A @ u - b).min() >= -1e-9
+        assert (u >= lb - 1e-12).all() and (u <= ub + 1e-12).all()
+        if status == RELAXED:
+            np.testing.assert_allclose(viol, np.maximum(b - A @ u, 0.0), atol=1e-12)
+
+
+def _least_violation_reference(k, A, b, lb, ub, eps=1e-6) -> np.ndarray:
+    """The row-normalized violations of quadprog's ``min ½‖s‖² + ½ε‖u − k‖²`` (ε = 1e-6: quadprog needs P > 0)."""
+    m, q = len(k), len(b)
+    norm = np.linalg.norm(A, axis=1)
+    norm[norm == 0] = 1.0
+    An, bn = A / norm[:, None], b / norm
+    P = np.diag(np.r_[np.full(m, eps), np.ones(q)])
+    rows = [np.hstack([An, np.eye(q)]), np.eye(q, m + q, m), np.eye(m, m + q), -np.eye(m, m + q)]
+    x = quadprog.solve_qp(P, np.r_[eps * k, np.zeros(q)], np.vstack(rows).T,
+                          np.concatenate([bn, np.zeros(q), lb, -ub]), 0)[0]
+    return np.maximum(bn - An @ x[:m], 0.0)
+
+
+@settings(max_examples=150, deadline=None)
+@given(problems(infeasible=True))
+def test_infeasible_problems_are_relaxed_to_the_least_violation(prob):
+    k, A, b, lb, ub = prob
+    norm = np.linalg.norm(A, axis=1)
+    norm[norm == 0] = 1.0
+    best = np.linalg.norm(_least_violation_reference(*prob))
+    for u, status, viol in _c_and_torch(prob):
+        assert status == RELAXED
+        assert (u >= lb - 1e-12).all() and (u <= ub + 1e-12).all()
+        # no more row-normalized violation than quadprog's near-lexicographic solution
+        assert np.linalg.norm(viol / norm) <= best + 1e-6 * (1 + best)
+    (u_c, _, _), (u_t, _, _) = _c_and_torch(prob)
+    np.testing.assert_allclose(u_c, u_t, atol=1e-6)
+
+
+@settings(max_examples=60, deadline=None)
+@given(problems(infeasible=True))
+def test_policies_slack_and_raise_in_c(prob):
+    k, A, b, lb, ub = (a[None] for a in prob)
+    u, status, viol = dense_qp.solve(k, A, b, lb, ub, "raise")
+    assert status[0] == 2  # INFEASIBLE: no relaxed solution accepted
+    u, status, viol = dense_qp.solve(k, A, b, lb, ub, "slack", rho=1e6)
+    res = ActiveSetQP(policy="slack")(QPProblem(*(torch.as_tensor(a) for a in (k, A, b, lb, ub))))
+    assert status[0] == RELAXED
+    np.testing.assert_allclose(u, res.u.numpy(), atol=1e-6)
+
+
+def test_dense_qp_batch_equals_one_by_one_and_refuses_too_many_rows():
+    rng = np.random.default_rng(0)
+    B, m, q = 500, 3, 8
+    k, A, b = rng.normal(size=(B, m)), rng.normal(size=(B, q, m)), 0.3 * rng.normal(size=(B, q))
+    lb, ub = -np.ones((B, m)), np.ones((B, m))
+    u, status, viol = dense_qp.solve(k, A, b, lb, ub)
+    assert 0 < (status == RELAXED).sum() < B
+    for i in range(0, B, 50):
+        one = dense_qp.solve(k[i:i + 1], A[i:i + 1], b[i:i + 1], lb[i:i + 1], ub[i:i + 1])
+        assert np.array_equal(one[0][0], u[i]) and one[1][0] == status[i]
+    # an unbounded side of the box: +-inf
+    u_inf, status_inf, _ = dense_qp.solve(k, A, b, np.full((B, m), -np.inf), ub)
+    assert (status_inf <= status).all()
+    with pytest.raises(ValueError, match="q <= 16"):
+        dense_qp.solve(k, np.zeros((B, 17, m)), np.zeros((B, 17)), lb, ub)
+
+
+# adaptive cruise control in SI units (Ames et al. 2014): x = (D, v, v0), u the wheel force in N
+MASS, G, T_H, ALPHA = 1650.0, 9.81, 1.8, 1.0
+F0, F1, F2 = 0.1, 5.0, 0.25  # rolling resistance F_r = f0 + f1 v + f2 v² (N)
+
+
+def _cruise_problems() -> tuple[QPProblem, torch.Tensor]:
+    """One QP per state of a grid; ``h = D − T_H v``, row ``a u >= b`` of ``ḣ + α h >= 0``; which brake beyond capacity."""
+    D, v, v0 = torch.meshgrid(torch.linspace(5.0, 100.0, 20, dtype=torch.float64),
+                              torch.linspace(10.0, 35.0, 16, dtype=torch.float64),
+                              torch.linspace(10.0, 25.0, 4, dtype=torch.float64), indexing="ij")
+    D, v, v0 = D.flatten(), v.flatten(), v0.flatten()
+    Fr = F0 + F1 * v + F2 * v**2
+    h = D - T_H * v
+    a = torch.full_like(v, -T_H / MASS)  # ḣ = v0 − v − T_H (u − F_r)/M
+    b = -(v0 - v + T_H * Fr / MASS + ALPHA * h)
+    k = (Fr - MASS * 0.5 * (v - 22.0)).clamp(-1e4, 1e4)  # cruise at 22 m/s
+    lb = torch.full_like(v, -0.3 * MASS * G)[:, None]
+    ub = -lb
+    beyond = a * lb[:, 0] < b  # even full braking misses the row
+    return QPProblem(k[:, None], a[:, None, None], b[:, None], lb, ub), beyond
+
+
+def test_least_violation_brakes_fully_on_cruise_control_in_newtons():
+    problem, beyond = _cruise_problems()
+    n = int(beyond.sum())
+    assert 50 < n < len(beyond) - 50
+    # full braking: u = lb to 1e-9 relative (a few ulps of 4856 N)
+    full = lambda u: ((u[:, 0] - problem.lb[:, 0]).abs() <= 1e-9 * problem.lb[:, 0].abs()) & beyond  # noqa: E731
+    args = [t.numpy() for t in (problem.u_nom, problem.A, problem.b, problem.lb, problem.ub)]
+    u_c, status_c, _ = dense_qp.solve(*args)
+    assert int(full(torch.as_tensor(u_c)).sum()) == n and ((status_c == RELAXED) == beyond.numpy()).all()
+    for backend in (ClosedFormQP(), ActiveSetQP(), DaqpQP(), PiqpQP()):
+        res = backend(problem)
+        assert torch.equal(res.status == RELAXED, beyond), backend
+        torch.testing.assert_close(res.u[beyond], problem.lb[beyond], atol=1e-6, rtol=0)
+    exact = int(full(ClosedFormQP()(problem).u).sum())
+    # the old policy: slack of weight 1e6 on the raw rows (N and m/s), unit-dependent
+    old = ClosedFormQP(policy="slack").solve(problem, 1e6).u
+    old_full = int(full(old).sum())
+    print(f"cruise control: {n} states beyond braking capacity; least-violation brakes fully on {exact}, "
+          f"raw slack rho=1e6 on {old_full}, accelerates on {int(((old[:, 0] > 0) & beyond).sum())}")
+    assert exact == n and old_full < n
