@@ -183,3 +183,64 @@ def test_least_violation_brakes_fully_on_cruise_control_in_newtons():
     print(f"cruise control: {n} states beyond braking capacity; least-violation brakes fully on {exact}, "
           f"raw slack rho=1e6 on {old_full}, accelerates on {int(((old[:, 0] > 0) & beyond).sum())}")
     assert exact == n and old_full < n
+
+
+def _fused_lib():
+    """The fused closed forms of `hocbf.fastpath.qp` compiled with a batched wrapper."""
+    import ctypes
+
+    from hocbf.fastpath import qp as fused
+    from hocbf.fastpath.scalar import C_PRELUDE
+    wrap = r"""
+void row_batch(int64_t B, int m, const double* k, const double* a, const double* b, const double* lb,
+               const double* ub, double rho, double* u, double* slack, double* status) {
+    for (int64_t i = 0; i < B; ++i)
+        hocbf_qp_row(m, k + i * m, a + i * m, b[i], lb + i * m, ub + i * m, rho, u + i * m, slack + i, status + i);
+}
+void scalar_batch(int64_t B, int q, const double* k, const double* a, const double* b, const double* lb,
+                  const double* ub, double rho, double* u, double* slack, double* status) {
+    for (int64_t i = 0; i < B; ++i)
+        hocbf_qp_scalar(q, k[i], a + i * q, b + i * q, lb[i], ub[i], rho, u + i, slack + i * q, status + i);
+}
+"""
+    lib = cbuild.build("\n".join([C_PRELUDE, fused.C_SOURCE, wrap]))
+    for f in (lib.row_batch, lib.scalar_batch):
+        f.argtypes = [ctypes.c_int64, ctypes.c_int] + [ctypes.c_void_p] * 5 + [ctypes.c_double] + [ctypes.c_void_p] * 3
+    return lib, fused
+
+
+@pytest.mark.parametrize("policy, rho", [("least-violation", 0.0), ("slack", 1e6)])
+def test_fused_closed_forms_apply_the_policies(policy, rho):
+    lib, fused = _fused_lib()
+    rng = np.random.default_rng(3)
+    B, m, q = 400, 3, 5
+    k, a, b = 2 * rng.normal(size=(B, m)), rng.normal(size=(B, m)) * rng.choice([1e-3, 1.0, 1e3], (B, 1)), rng.normal(size=B)
+    a[::7, 1] = 0.0
+    lb, ub = -rng.uniform(0.5, 2, (B, m)), rng.uniform(0.5, 2, (B, m))
+    b += np.abs(a) @ np.ones(m) * rng.choice([0.0, 1.5], B)  # about half beyond the box
+    u, slack, status = np.empty((B, m)), np.empty(B), np.empty(B)
+    lib.row_batch(B, m, *(x.ctypes.data for x in (k, a, b, lb, ub)), rho, u.ctypes.data, slack.ctypes.data,
+                  status.ctypes.data)
+    ref = ClosedFormQP(policy=policy)(QPProblem(*(torch.as_tensor(x) for x in (k, a[:, None], b[:, None], lb, ub))))
+    assert 50 < (status == 1).sum() < B - 50
+    np.testing.assert_array_equal(status, ref.status.numpy())
+    np.testing.assert_allclose(u, ref.u.numpy(), atol=1e-9 * (1 + np.abs(u).max()), rtol=0)
+    np.testing.assert_allclose(slack, ref.violation[:, 0].numpy(), atol=1e-9 * (1 + np.abs(b).max()), rtol=0)
+    for i in range(0, B, 37):
+        py = fused.solve_row(k[i], a[i], b[i], lb[i], ub[i], rho)
+        np.testing.assert_allclose(py[0], u[i], atol=1e-12, rtol=1e-12)
+    # one control, q rows: the unique least violation in 1-D, or the slack QP, as the C dense QP
+    k1, a1, b1 = k[:, :1], rng.normal(size=(B, q)) * rng.choice([1e-2, 1.0, 1e2], (B, q)), rng.normal(size=(B, q))
+    a1[::5, 0] = 0.0
+    u1, s1, st1 = np.empty(B), np.empty((B, q)), np.empty(B)
+    inputs = [np.ascontiguousarray(x) for x in (k1, a1, b1, lb[:, 0], ub[:, 0])]  # alive during the call
+    lib.scalar_batch(B, q, *(x.ctypes.data for x in inputs), rho, u1.ctypes.data, s1.ctypes.data, st1.ctypes.data)
+    u_d, st_d, v_d = dense_qp.solve(k1, a1[..., None], b1, lb[:, :1], ub[:, :1], policy, rho)
+    assert 50 < (st1 == 1).sum() < B - 50
+    np.testing.assert_array_equal(st1, st_d)
+    np.testing.assert_allclose(u1, u_d[:, 0], atol=1e-7, rtol=0)
+    # the dense QP's stage 1 is regularized by ε = 1e-8: u to ~1e-8, raw violations to ~1e-8 |a|
+    assert (np.abs(s1 - v_d) <= 1e-7 * (1 + np.abs(a1))).all()
+    for i in range(0, B, 37):
+        py = fused.solve_scalar(k1[i, 0], a1[i], b1[i], lb[i, 0], ub[i, 0], rho)
+        np.testing.assert_allclose(py[0][0], u1[i], atol=1e-12, rtol=1e-12)

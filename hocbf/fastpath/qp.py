@@ -2,8 +2,12 @@
 
 Two structures have a closed form: one constraint with any ``m`` (the breakpoint search of
 `ClosedFormQP`, ported line for line), and one control with any ``q`` (an interval, or, when the
-interval is empty, the 1-D relaxed QP ``min ½(u−k)² + ½ρ Σ max(0, b_i − a_i u)²`` on the box,
-whose derivative is piecewise linear). Both solve the problem of `hocbf.qp`, slack policy included.
+interval is empty, on the unit-normal rows, the 1-D relaxed QP ``min ½(u−k)² + ½ρ Σ max(0, b_i − a_i u)²``
+on the box, whose derivative is piecewise linear). Both solve the problem of `hocbf.qp` with its
+policies: ``rho > 0`` is ``slack`` (dimensionless ρ on unit-normal rows, as `QPBackend`), ``rho <= 0``
+is ``least-violation`` (exact: the box corner maximizing ``a·u`` for one row; the unique minimiser of
+the summed squared violations on the box for one control). ``status`` is 1.0 (RELAXED) where the hard
+QP is infeasible, ``slack`` the violation ``max(0, b − A u)`` of each row (0 where feasible).
 """
 from __future__ import annotations
 
@@ -21,7 +25,8 @@ def fusable(m: int, q: int) -> bool:
 
 C_SOURCE = r"""
 #define HOCBF_REL_TOL 1e-12
-/* one constraint a.u >= b, any m: ClosedFormQP */
+/* one constraint a.u >= b, any m: ClosedFormQP. rho > 0: the slack policy on the unit-normal row
+   (weight rho/|a|^2 on the raw one); rho <= 0: least-violation (the box corner maximizing a.u) */
 static void hocbf_qp_row(int m, const double* k, const double* a, double b, const double* lb,
                          const double* ub, double rho, double* u, double* slack, double* status) {
     double best = 0.0;
@@ -32,7 +37,20 @@ static void hocbf_qp_row(int m, const double* k, const double* a, double b, cons
     }
     double scale = hocbf_max(hocbf_max(fabs(b), fabs(best)), 1.0);
     int feasible = best >= b - HOCBF_REL_TOL * scale;
-    double inv_rho = feasible ? 0.0 : 1.0 / rho;
+    double norm2 = 0.0;
+    for (int i = 0; i < m; ++i) norm2 += a[i] * a[i];
+    if (norm2 == 0) norm2 = 1.0;
+    if (!feasible && rho <= 0) {  /* least-violation: exact */
+        double viol = b;
+        for (int i = 0; i < m; ++i) {
+            u[i] = a[i] > 0 ? ub[i] : a[i] < 0 ? lb[i] : hocbf_min(hocbf_max(k[i], lb[i]), ub[i]);
+            viol -= a[i] * u[i];
+        }
+        slack[0] = hocbf_max(viol, 0.0);
+        *status = 1.0;
+        return;
+    }
+    double inv_rho = feasible ? 0.0 : norm2 / rho;
     double enter[m], leave[m], t[2 * m + 1], g[2 * m + 1];
     for (int i = 0; i < m; ++i) {
         int nz = a[i] != 0;
@@ -72,34 +90,43 @@ static void hocbf_qp_row(int m, const double* k, const double* a, double b, cons
     double step = slope > 0 ? (b - g[j]) / slope : 0.0;
     double lam = hocbf_max(t[j] + step, 0.0);
     for (int i = 0; i < m; ++i) u[i] = hocbf_min(hocbf_max(k[i] + lam * a[i], lb[i]), ub[i]);
-    slack[0] = lam * inv_rho;
+    double viol = b;
+    for (int i = 0; i < m; ++i) viol -= a[i] * u[i];
+    slack[0] = feasible ? 0.0 : hocbf_max(viol, 0.0);
     *status = feasible ? 0.0 : 1.0;
 }
 
-/* derivative of the relaxed 1-D objective at u */
-static double hocbf_dslack(int q, double k, const double* a, const double* b, double rho, double u) {
-    double d = u - k;
+/* derivative of the relaxed 1-D objective at u: w_k (u - k) - rho sum a_i (b_i - a_i u)_+ */
+static double hocbf_dslack(int q, double w_k, double k, const double* a, const double* b, double rho, double u) {
+    double d = w_k * (u - k);
     for (int i = 0; i < q; ++i) { double v = b[i] - a[i] * u; if (v > 0) d -= rho * a[i] * v; }
     return d;
 }
 
-/* one control, q constraints a_i u >= b_i */
-static void hocbf_qp_scalar(int q, double k, const double* a, const double* b, double lb, double ub,
+/* one control, q constraints a_i u >= b_i; where infeasible, on the unit-normal rows: rho > 0 the
+   slack policy, rho <= 0 least-violation (min sum of squared violations on the box; unique in 1-D) */
+static void hocbf_qp_scalar(int q, double k, const double* a_raw, const double* b_raw, double lb, double ub,
                             double rho, double* u, double* slack, double* status) {
     double lo = lb, hi = ub;
     int ok = 1;
     for (int i = 0; i < q; ++i) {
-        if (a[i] > 0) lo = hocbf_max(lo, b[i] / a[i]);
-        else if (a[i] < 0) hi = hocbf_min(hi, b[i] / a[i]);
-        else if (b[i] > HOCBF_REL_TOL * hocbf_max(fabs(b[i]), 1.0)) ok = 0;
+        if (a_raw[i] > 0) lo = hocbf_max(lo, b_raw[i] / a_raw[i]);
+        else if (a_raw[i] < 0) hi = hocbf_min(hi, b_raw[i] / a_raw[i]);
+        else if (b_raw[i] > HOCBF_REL_TOL * hocbf_max(fabs(b_raw[i]), 1.0)) ok = 0;
     }
-    if (ok && lo <= hi + HOCBF_REL_TOL * hocbf_max(hocbf_max(fabs(lo), fabs(hi)), 1.0)) {
+    if ((ok || rho <= 0) && lo <= hi + HOCBF_REL_TOL * hocbf_max(hocbf_max(fabs(lo), fabs(hi)), 1.0)) {
+        /* feasible, or (least-violation) infeasible only through a zero row, which u cannot change */
         *u = hocbf_min(hocbf_max(k, lo), hi);
-        for (int i = 0; i < q; ++i) slack[i] = 0.0;
-        *status = 0.0;
+        for (int i = 0; i < q; ++i) slack[i] = ok ? 0.0 : hocbf_max(b_raw[i] - a_raw[i] * (*u), 0.0);
+        *status = ok ? 0.0 : 1.0;
         return;
     }
-    double p[q];
+    double a[q], b[q], p[q];
+    for (int i = 0; i < q; ++i) {  /* unit-normal rows: a = +-1 (a zero row stays, it moves nothing) */
+        double na = a_raw[i] != 0 ? fabs(a_raw[i]) : 1.0;
+        a[i] = a_raw[i] / na; b[i] = b_raw[i] / na;
+    }
+    double w_k = rho > 0 ? 1.0 : 0.0, w = rho > 0 ? rho : 1.0;
     int n = 0;
     for (int i = 0; i < q; ++i)
         if (a[i] != 0) {
@@ -108,16 +135,17 @@ static void hocbf_qp_scalar(int q, double k, const double* a, const double* b, d
             p[j + 1] = v; ++n;
         }
     int seg = 0;  /* the root of the increasing derivative lies in (p[seg-1], p[seg]] */
-    while (seg < n && hocbf_dslack(q, k, a, b, rho, p[seg]) < 0) ++seg;
+    while (seg < n && hocbf_dslack(q, w_k, k, a, b, w, p[seg]) < 0) ++seg;
     double left = seg > 0 ? p[seg - 1] : -INFINITY, right = seg < n ? p[seg] : INFINITY;
     double probe = isfinite(left) && isfinite(right) ? 0.5 * (left + right)
                  : isfinite(left) ? left + 1.0 : isfinite(right) ? right - 1.0 : 0.0;
-    double num = k, den = 1.0;
+    double num = w_k * k, den = w_k;
     for (int i = 0; i < q; ++i)
-        if (a[i] != 0 && a[i] * probe < b[i]) { num += rho * a[i] * b[i]; den += rho * a[i] * a[i]; }
-    double root = hocbf_min(hocbf_max(num / den, left), right);
+        if (a[i] != 0 && a[i] * probe < b[i]) { num += w * a[i] * b[i]; den += w * a[i] * a[i]; }
+    /* den = 0: the derivative is 0 on the segment (no violated row), any point of it is a minimiser */
+    double root = den > 0 ? hocbf_min(hocbf_max(num / den, left), right) : isfinite(right) ? right : left;
     *u = hocbf_min(hocbf_max(root, lb), ub);
-    for (int i = 0; i < q; ++i) slack[i] = hocbf_max(b[i] - a[i] * (*u), 0.0);
+    for (int i = 0; i < q; ++i) slack[i] = hocbf_max(b_raw[i] - a_raw[i] * (*u), 0.0);
     *status = 1.0;
 }
 
@@ -174,14 +202,18 @@ def _clip(v: float, lo: float, hi: float) -> float:
 
 def solve_row(k: Sequence[float], a: Sequence[float], b: float, lb: Sequence[float], ub: Sequence[float],
               rho: float) -> tuple[list[float], float, list[float]]:
-    """One constraint, any ``m``: ``(u, status, slack)`` as `ClosedFormQP` (Python floats)."""
+    """One constraint, any ``m``: ``(u, status, slack)`` as `ClosedFormQP` (Python floats); ``rho <= 0``: least-violation."""
     m = len(k)
     best = 0.0
     for i in range(m):
         corner = 0.0 if a[i] == 0 else (ub[i] if a[i] > 0 else lb[i])
         best += a[i] * corner
     feasible = best >= b - REL_TOL * max(abs(b), abs(best), 1.0)
-    inv_rho = 0.0 if feasible else 1.0 / rho
+    norm2 = sum(v * v for v in a) or 1.0
+    if not feasible and rho <= 0:
+        u = [ub[i] if a[i] > 0 else lb[i] if a[i] < 0 else _clip(k[i], lb[i], ub[i]) for i in range(m)]
+        return u, 1.0, [max(b - sum(a[i] * u[i] for i in range(m)), 0.0)]
+    inv_rho = 0.0 if feasible else norm2 / rho
     enter, leave = [math.inf] * m, [math.inf] * m
     for i in range(m):
         if a[i] != 0:
@@ -199,25 +231,37 @@ def solve_row(k: Sequence[float], a: Sequence[float], b: float, lb: Sequence[flo
     j = max(below - 1, 0)
     slope = inv_rho + sum(a[i] * a[i] for i in range(m) if enter[i] <= ts[j] < leave[i])
     lam = max(ts[j] + ((b - g[j]) / slope if slope > 0 else 0.0), 0.0)
-    return [_clip(k[i] + lam * a[i], lb[i], ub[i]) for i in range(m)], 0.0 if feasible else 1.0, [lam * inv_rho]
+    u = [_clip(k[i] + lam * a[i], lb[i], ub[i]) for i in range(m)]
+    viol = 0.0 if feasible else max(b - sum(a[i] * u[i] for i in range(m)), 0.0)
+    return u, 0.0 if feasible else 1.0, [viol]
 
 
-def solve_scalar(k: float, a: Sequence[float], b: Sequence[float], lb: float, ub: float,
+def solve_scalar(k: float, a_raw: Sequence[float], b_raw: Sequence[float], lb: float, ub: float,
                  rho: float) -> tuple[list[float], float, list[float]]:
-    """One control, any ``q``: ``(u, status, slack)`` of the hard QP, else of the relaxed one."""
-    q, lo, hi, ok = len(a), lb, ub, True
+    """One control, any ``q``: ``(u, status, slack)`` as ``hocbf_qp_scalar`` (``rho <= 0``: least-violation)."""
+    q, lo, hi, ok = len(a_raw), lb, ub, True
     for i in range(q):
-        if a[i] > 0:
-            lo = max(lo, b[i] / a[i])
-        elif a[i] < 0:
-            hi = min(hi, b[i] / a[i])
-        elif b[i] > REL_TOL * max(abs(b[i]), 1.0):
+        if a_raw[i] > 0:
+            lo = max(lo, b_raw[i] / a_raw[i])
+        elif a_raw[i] < 0:
+            hi = min(hi, b_raw[i] / a_raw[i])
+        elif b_raw[i] > REL_TOL * max(abs(b_raw[i]), 1.0):
             ok = False
-    if ok and lo <= hi + REL_TOL * max(abs(lo), abs(hi), 1.0):
-        return [_clip(k, lo, hi)], 0.0, [0.0] * q
+
+    def result(u: float) -> tuple[list[float], float, list[float]]:
+        return [u], 0.0 if ok_all else 1.0, [0.0 if ok_all else max(b_raw[i] - a_raw[i] * u, 0.0) for i in range(q)]
+
+    if (ok or rho <= 0) and lo <= hi + REL_TOL * max(abs(lo), abs(hi), 1.0):
+        ok_all = ok
+        return result(_clip(k, lo, hi))
+    ok_all = False
+    norm = [abs(v) if v != 0 else 1.0 for v in a_raw]
+    a = [a_raw[i] / norm[i] for i in range(q)]
+    b = [b_raw[i] / norm[i] for i in range(q)]
+    w_k, w = (1.0, rho) if rho > 0 else (0.0, 1.0)
 
     def slope(u: float) -> float:
-        return u - k - sum(rho * a[i] * (b[i] - a[i] * u) for i in range(q) if b[i] - a[i] * u > 0)
+        return w_k * (u - k) - sum(w * a[i] * (b[i] - a[i] * u) for i in range(q) if b[i] - a[i] * u > 0)
 
     p = sorted(b[i] / a[i] for i in range(q) if a[i] != 0)
     seg = 0
@@ -229,10 +273,10 @@ def solve_scalar(k: float, a: Sequence[float], b: Sequence[float], lb: float, ub
         probe = 0.5 * (left + right)
     else:
         probe = left + 1.0 if math.isfinite(left) else right - 1.0 if math.isfinite(right) else 0.0
-    num, den = k, 1.0
+    num, den = w_k * k, w_k
     for i in range(q):
         if a[i] != 0 and a[i] * probe < b[i]:
-            num += rho * a[i] * b[i]
-            den += rho * a[i] * a[i]
-    u = _clip(_clip(num / den, left, right), lb, ub)
-    return [u], 1.0, [max(b[i] - a[i] * u, 0.0) for i in range(q)]
+            num += w * a[i] * b[i]
+            den += w * a[i] * a[i]
+    root = _clip(num / den, left, right) if den > 0 else right if math.isfinite(right) else left
+    return result(_clip(root, lb, ub))
