@@ -22,7 +22,7 @@ DEFAULT_SETTINGS: dict[str, Any] = {
     "eps_duality_gap_rel": 1e-13,
 }
 
-#: a problem structure: (hard or relaxed, m, q, with bounds)
+#: a problem structure: (hard, relaxed with its ρ, or violation; m, q, with bounds)
 Key = tuple[str, int, int, bool]
 
 
@@ -71,32 +71,33 @@ class PiqpQP(QPBackend):
             bounds = {"x_l": lb[i], "x_u": ub[i]} if box else {}
             x, solved = self._solve_one(("hard", m, q, box), P, c=-k[i], G=G[i], h_l=b[i], **bounds)
             u[i], status[i] = x, OPTIMAL if solved else RELAXED
-        bad = np.flatnonzero(status == RELAXED)
-        if bad.size:
-            # the relaxed QP in x = [u, √ρ s]: A u + s >= b, s >= 0, so that P = I (PIQP may not converge
-            # on diag(1, ρ)); ρ = inf: x = [u, s], P = diag(0, I), the pure violation
-            n = bad.size
-            P = np.diag(np.r_[np.zeros(m), np.ones(q)]) if math.isinf(rho) else np.eye(m + q)
-            c = np.concatenate([np.zeros_like(k[bad]) if math.isinf(rho) else -k[bad], np.zeros((n, q))], 1)
-            root = 1.0 if math.isinf(rho) else np.sqrt(rho)
-            G = _fortran(np.concatenate([A[bad], w[bad][:, :, None] * np.eye(q) / root], 2))  # w (A u + s) >= w b
-            x_l = np.concatenate([lb[bad], np.zeros((n, q))], 1)
-            x_u = np.concatenate([ub[bad], np.full((n, q), np.inf)], 1)
-            for j, i in enumerate(bad):
-                key = ("violation" if math.isinf(rho) else "relaxed", m, q, True)
-                x, solved = self._solve_one(key, P, c=c[j], G=G[j], h_l=b[i], x_l=x_l[j], x_u=x_u[j]
+        for i in np.flatnonzero(status == RELAXED):
+            x, solved = self._relaxed(k[i], A[i], b[i], w[i], lb[i], ub[i], rho)
+            if not solved and math.isinf(rho):  # PIQP may stall on a pure-violation QP: a heavy slack instead
+                x, solved = self._relaxed(k[i], A[i], b[i], w[i], lb[i], ub[i], 1e4)
+            if not solved:
+                raise ConfigError(
+                    f"PIQP did not solve the relaxed QP of state {i}, which always has a "
+                    "solution; raise its max_iter, loosen eps_abs/eps_rel, or use solver='daqp'"
                 )
-                if not solved:
-                    raise ConfigError(
-                        f"PIQP did not solve the relaxed QP of state {i}, which always has a "
-                        "solution; raise its max_iter, loosen eps_abs/eps_rel, or use solver='daqp'"
-                    )
-                u[i] = x[:m]
+            u[i] = x[:m]
         like = problem.u_nom
         return QPResult(
             u=torch.from_numpy(u * S).to(like),
             status=torch.from_numpy(status).to(like.device),
         )
+
+    def _relaxed(self, k: np.ndarray, A: np.ndarray, b: np.ndarray, w: np.ndarray, lb: np.ndarray,
+                 ub: np.ndarray, rho: float) -> tuple[np.ndarray, bool]:
+        """One relaxed QP in ``x = [u, s]``: ``A u + s >= b``, ``s >= 0``, ``P = diag(1, ρ)``; ``ρ = inf``:
+        ``P = diag(0, I)``, the pure violation (stage 1 of least-violation, exact)."""
+        (q, m), pure = A.shape, math.isinf(rho)
+        P = np.diag(np.r_[np.zeros(m), np.ones(q)]) if pure else np.diag(np.r_[np.ones(m), np.full(q, rho)])
+        c = np.r_[np.zeros(m) if pure else -k, np.zeros(q)]
+        G = np.asfortranarray(np.hstack([A, w[:, None] * np.eye(q)]))  # w (A u + s) >= w b
+        x_l, x_u = np.r_[lb, np.zeros(q)], np.r_[ub, np.full(q, np.inf)]
+        key = ("violation" if pure else f"relaxed {rho!r}", m, q, True)  # P is fixed at set-up
+        return self._solve_one(key, P, c=c, G=G, h_l=b, x_l=x_l, x_u=x_u)
 
     def _solve_one(self, key: Key, P: np.ndarray, **data: np.ndarray) -> tuple[np.ndarray, bool]:
         """PIQP's ``x`` and whether it reports the QP solved, from the solver cached for ``key``."""
