@@ -103,6 +103,7 @@ def _search(C: Tensor, d: Tensor, x0: Tensor, valid: Tensor) -> tuple[Tensor, Te
     p = torch.full((B,), -1, dtype=torch.long, device=dev)
     run = feasible.clone()
     Gram, rows = C @ C.mT, torch.arange(B, device=dev)
+    out_active, out_feasible, idx = active.clone(), feasible.clone(), rows
     for _ in range(8 * (n + nc) + 16):
         # states without a row to add pick the most violated one, or are done
         s = ((C * x[:, None]).sum(-1) - d) / safe_norm
@@ -111,8 +112,16 @@ def _search(C: Tensor, d: Tensor, x0: Tensor, valid: Tensor) -> tuple[Tensor, Te
         p = torch.where(new & (worst < -tol), j, p)
         lp = torch.where(new, 0.0, lp)
         run &= p >= 0
-        if not bool(run.any()):
-            return active, feasible
+        count = int(run.sum())
+        if 2 * count <= len(run):  # keep only the states still stepping: the tail is short
+            out_active[idx], out_feasible[idx] = active, feasible
+            if not count:
+                return out_active, out_feasible
+            keep = torch.nonzero(run).flatten()
+            C, d, x, active, lam, lp, p, run, feasible, norm, unit, safe_norm, tol, candidate, Gram, idx = (
+                t[keep] for t in (C, d, x, active, lam, lp, p, run, feasible, norm, unit, safe_norm, tol,
+                                  candidate, Gram, idx))
+            rows = torch.arange(len(keep), device=dev)
         pi = p.clamp_min(0)
         cp = C[rows, pi]  # (B, n)
         act = active & run[:, None]
