@@ -1,6 +1,7 @@
 """The safety-filter QP solved state by state with PIQP's dense interior-point solver."""
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -8,7 +9,7 @@ import piqp
 import torch
 
 from hocbf.errors import ConfigError
-from hocbf.qp import INFEASIBLE, OPTIMAL, Policy, QPBackend, QPProblem, QPResult
+from hocbf.qp import OPTIMAL, RELAXED, Policy, QPBackend, QPProblem, QPResult
 
 from ._numpy_qp import as_array, bound_array
 
@@ -21,7 +22,7 @@ DEFAULT_SETTINGS: dict[str, Any] = {
     "eps_duality_gap_rel": 1e-13,
 }
 
-#: a problem structure: (hard or relaxed, m, q, with bounds)
+#: a problem structure: (hard, relaxed with its ρ, or violation; m, q, with bounds)
 Key = tuple[str, int, int, bool]
 
 
@@ -35,7 +36,11 @@ class PiqpQP(QPBackend):
 
     name = "piqp"
 
-    def __init__(self, policy: Policy = "slack", slack_weight: float = 1e6, **settings: Any) -> None:
+    #: stage 1 of least-violation exactly: ``P = diag(0, I)`` in ``(u, s)`` (PIQP takes a semidefinite P;
+    #: it does not converge on weight 1e8 with controls in newtons)
+    least_violation_weight = math.inf
+
+    def __init__(self, policy: Policy = "least-violation", slack_weight: float = 1e6, **settings: Any) -> None:
         super().__init__(policy, slack_weight)
         known = {n for n in dir(piqp.DenseSolver().settings) if not n.startswith("_")}
         unknown = sorted(set(settings) - known)
@@ -44,47 +49,55 @@ class PiqpQP(QPBackend):
         self.settings = {**DEFAULT_SETTINGS, **settings}
         self._solvers: dict[Key, piqp.DenseSolver] = {}
 
-    def solve(self, problem: QPProblem) -> QPResult:
-        """``u: (B, m)``, ``status: (B,)``, ``slack: (B, q)``."""
+    def solve(self, problem: QPProblem, slack_weight: float | None = None) -> QPResult:
+        """``u: (B, m)``, ``status: (B,)``."""
+        rho = slack_weight or self.slack_weight
         k, A, b = as_array(problem.u_nom), as_array(problem.A), as_array(problem.b)
         (B, q, m), box = A.shape, problem.lb is not None or problem.ub is not None
         lb, ub = bound_array(problem.lb, k, -np.inf), bound_array(problem.ub, k, np.inf)
+        # u in units of S (the QP is homogeneous in k, b, lb, ub): PIQP's absolute tolerances cannot be
+        # met on controls in newtons
+        finite = lambda v: np.where(np.isfinite(v), np.abs(v), 0.0).max(-1, initial=0.0)  # noqa: E731
+        S = np.maximum.reduce([np.ones(B), finite(k), finite(lb), finite(ub)])[:, None]
+        k, b, lb, ub = k / S, b / S, lb / S, ub / S
         # rows scaled to entries <= 1 (same feasible set): PIQP's absolute tolerances cannot be met on a
         # row like a cubic chain's far from the obstacle (|b| ~ 1e7), and it then fails a feasible QP
         w = 1.0 / np.maximum(1.0, np.maximum(np.abs(A).max(-1, initial=0.0), np.abs(b)))  # (B, q)
         A, b = A * w[..., None], b * w
-        u, slack = np.empty((B, m)), np.zeros((B, q))
+        u = np.empty((B, m))
         status = np.full(B, OPTIMAL, dtype=np.int64)
         P, G = np.eye(m), _fortran(A)
         for i in range(B):
             bounds = {"x_l": lb[i], "x_u": ub[i]} if box else {}
             x, solved = self._solve_one(("hard", m, q, box), P, c=-k[i], G=G[i], h_l=b[i], **bounds)
-            u[i], status[i] = x, OPTIMAL if solved else INFEASIBLE
-        bad = np.flatnonzero(status == INFEASIBLE)
-        if bad.size:
-            # the relaxed QP in x = [u, s]: A u + s >= b, s >= 0 (PIQP may not converge without it)
-            n = bad.size
-            P = np.diag(np.r_[np.ones(m), np.full(q, self.slack_weight)])
-            c = np.concatenate([-k[bad], np.zeros((n, q))], 1)
-            G = _fortran(np.concatenate([A[bad], w[bad][:, :, None] * np.eye(q)], 2))  # w (A u + s) >= w b
-            x_l = np.concatenate([lb[bad], np.zeros((n, q))], 1)
-            x_u = np.concatenate([ub[bad], np.full((n, q), np.inf)], 1)
-            for j, i in enumerate(bad):
-                x, solved = self._solve_one(
-                    ("relaxed", m, q, True), P, c=c[j], G=G[j], h_l=b[i], x_l=x_l[j], x_u=x_u[j]
+            u[i], status[i] = x, OPTIMAL if solved else RELAXED
+        for i in np.flatnonzero(status == RELAXED):
+            x, solved = self._relaxed(k[i], A[i], b[i], w[i], lb[i], ub[i], rho)
+            if not solved and math.isinf(rho):  # PIQP may stall on a pure-violation QP: a heavy slack instead
+                x, solved = self._relaxed(k[i], A[i], b[i], w[i], lb[i], ub[i], 1e4)
+            if not solved:
+                raise ConfigError(
+                    f"PIQP did not solve the relaxed QP of state {i}, which always has a "
+                    "solution; raise its max_iter, loosen eps_abs/eps_rel, or use solver='daqp'"
                 )
-                if not solved:
-                    raise ConfigError(
-                        f"PIQP did not solve the relaxed QP of state {i}, which always has a "
-                        "solution; raise its max_iter, loosen eps_abs/eps_rel, or use solver='daqp'"
-                    )
-                u[i], slack[i] = x[:m], np.maximum(x[m:], 0.0)
+            u[i] = x[:m]
         like = problem.u_nom
         return QPResult(
-            u=torch.from_numpy(u).to(like),
+            u=torch.from_numpy(u * S).to(like),
             status=torch.from_numpy(status).to(like.device),
-            slack=torch.from_numpy(slack).to(like),
         )
+
+    def _relaxed(self, k: np.ndarray, A: np.ndarray, b: np.ndarray, w: np.ndarray, lb: np.ndarray,
+                 ub: np.ndarray, rho: float) -> tuple[np.ndarray, bool]:
+        """One relaxed QP in ``x = [u, s]``: ``A u + s >= b``, ``s >= 0``, ``P = diag(1, ρ)``; ``ρ = inf``:
+        ``P = diag(0, I)``, the pure violation (stage 1 of least-violation, exact)."""
+        (q, m), pure = A.shape, math.isinf(rho)
+        P = np.diag(np.r_[np.zeros(m), np.ones(q)]) if pure else np.diag(np.r_[np.ones(m), np.full(q, rho)])
+        c = np.r_[np.zeros(m) if pure else -k, np.zeros(q)]
+        G = np.asfortranarray(np.hstack([A, w[:, None] * np.eye(q)]))  # w (A u + s) >= w b
+        x_l, x_u = np.r_[lb, np.zeros(q)], np.r_[ub, np.full(q, np.inf)]
+        key = ("violation" if pure else f"relaxed {rho!r}", m, q, True)  # P is fixed at set-up
+        return self._solve_one(key, P, c=c, G=G, h_l=b, x_l=x_l, x_u=x_u)
 
     def _solve_one(self, key: Key, P: np.ndarray, **data: np.ndarray) -> tuple[np.ndarray, bool]:
         """PIQP's ``x`` and whether it reports the QP solved, from the solver cached for ``key``."""
