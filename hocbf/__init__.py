@@ -9,7 +9,7 @@ from .errors import (CastWarning, CheckpointError, ConfigError, HocbfError, Infe
                      RelativeDegreeError, ShapeError, UnknownPluginError, UserCodeError)
 from .goal import BoxGoal
 from .jet import Jet
-from .qp import INFEASIBLE, OPTIMAL, QPBackend, QPProblem, QPResult
+from .qp import INFEASIBLE, OPTIMAL, RELAXED, QPBackend, QPProblem, QPResult
 from .registry import make, make_barrier, make_controller, make_solver, make_system, plugins, register
 from .residual import Remainder, ResidualModel, ZeroResidual
 from .safety_filter import FilterResult, SafetyFilter
@@ -34,7 +34,7 @@ def __getattr__(name: str):
 __all__ = [
     "Barrier", "BoxGoal", "CastWarning", "CheckpointError", "ClassK", "ConfigError", "Controller", "Cubic", "FilterResult",
     "FunctionClassK", "HOCBF", "HocbfError", "INFEASIBLE", "InfeasibleError", "Jet", "Linear", "LogError",
-    "NonFiniteError", "OPTIMAL", "Power", "QPBackend", "QPProblem", "QPResult", "RelativeDegreeError",
+    "NonFiniteError", "OPTIMAL", "RELAXED", "Power", "QPBackend", "QPProblem", "QPResult", "RelativeDegreeError",
     "Remainder", "ResidualModel", "SafetyFilter", "ShapeError", "System", "Trajectory", "UnknownPluginError",
     "UserCodeError", "ZeroResidual", "detect_relative_degree", "make", "make_barrier", "make_controller", "make_solver",
     "make_system", "plugins", "register", "rk4_step", "simulate", *_LEARNING,

@@ -96,6 +96,10 @@ def violation(problem: QPProblem, u: Tensor) -> Tensor:
     return (problem.b.to(u) - (problem.A.to(u) @ u[..., None])[..., 0]).clamp_min(0.0)
 
 
+#: proximal refinements of least-violation's stage 1 (see `QPBackend.least_violation`)
+REFINE_STEPS = 2
+
+
 class QPBackend(ABC):
     """Solves a batch of safety-filter QPs; returns ``u``, a status and the violations per state.
 
@@ -153,10 +157,15 @@ class QPBackend(ABC):
             return first
         u1 = first.u[bad]
         A, b = problem.A[bad].to(u1), problem.b[bad].to(u1)
+        pick = lambda t: None if t is None else t.expand_as(problem.u_nom)[bad]  # noqa: E731
+        # proximal steps u ← argmin ½‖u − u₁‖² + ρ/2‖s‖²: each shrinks stage 1's O(1/ρ) error in the
+        # violation by about 1/ρ, so the held violations are the least ones to rounding
+        for _ in range(REFINE_STEPS):
+            u1 = self.solve(QPProblem(u1, A, b, pick(problem.lb), pick(problem.ub)), self.least_violation_weight).u.to(u1)
         reached = (A @ u1[..., None])[..., 0]
         scale = 1 + u1.abs().amax(-1, keepdim=True)
-        held = torch.minimum(b, reached) - STAGE2_TOL * (scale + b.abs())
-        pick = lambda t: None if t is None else t.expand_as(problem.u_nom)[bad]  # noqa: E731
+        bound = torch.minimum(b, reached)  # a violated row is held at what stage 1 reached
+        held = bound - STAGE2_TOL * (scale + bound.abs())
         second = self.solve(QPProblem(problem.u_nom[bad], A, held, pick(problem.lb), pick(problem.ub)),
                             self.slack_weight)
         ok = (second.status == OPTIMAL)[:, None]

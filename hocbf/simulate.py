@@ -12,7 +12,7 @@ from torch import Tensor
 from .barrier import Barrier
 from .compiled import FusedRollout
 from .errors import ConfigError, NonFiniteError
-from .qp import INFEASIBLE
+from .qp import OPTIMAL
 from .system import System, check_batch
 
 Policy = Callable[[Tensor, Tensor], Tensor]
@@ -141,7 +141,7 @@ def simulate(system: System, policy: Policy, x0: Tensor, dt: float, steps: int, 
         if filt is not None:
             result = filt.filter(x, t)
             u = result.u
-            infeasible += ((result.status == INFEASIBLE) & active).long()
+            infeasible += ((result.status != OPTIMAL) & active).long()
         else:
             u = policy(x, t)
         x_next = rk4_step(system, x, t, u, dt)

@@ -9,7 +9,7 @@ import pytest
 import torch
 
 import hocbf
-from hocbf import HOCBF, INFEASIBLE, OPTIMAL, InfeasibleError, SafetyFilter, simulate
+from hocbf import HOCBF, RELAXED, OPTIMAL, InfeasibleError, SafetyFilter, simulate
 from hocbf.qp import QPProblem
 
 F64 = torch.float64
@@ -143,11 +143,11 @@ def test_every_infeasible_step_is_reported_and_slack_relaxes_it(solver):
         a, b, k = res.a[:, 0, 0], res.b[:, 0], res.u_nominal[:, 0]
         best = torch.maximum(a * lo, a * hi)  # the most a·u can be on the box
         clear = (best - b).abs() > 1e-7  # away from the feasibility boundary, where rounding decides
-        assert torch.equal(res.status[clear] == INFEASIBLE, (best < b)[clear]), step
+        assert torch.equal(res.status[clear] == RELAXED, (best < b)[clear]), step
         assert bool(((res.u[:, 0] >= lo - 1e-9) & (res.u[:, 0] <= hi + 1e-9)).all())  # the box stays hard
         ok = res.status == OPTIMAL
         assert bool((a[ok] * res.u[ok, 0] >= b[ok] - 1e-7).all())
-        bad = res.status == INFEASIBLE
+        bad = res.status == RELAXED
         if bool(bad.any()):  # the slack QP's solution, not some other fallback
             want = relaxed_solution(k[bad], a[bad], b[bad], lo, hi, rho)
             torch.testing.assert_close(res.u[bad, 0], want, atol=1e-6, rtol=0)
@@ -166,13 +166,13 @@ def test_raise_policy_raises_at_the_first_infeasible_step_naming_the_states():
     t = torch.zeros(len(x), dtype=F64)
     for step in range(100):
         res = slack.filter(x, t)
-        if bool((res.status == INFEASIBLE).any()):
+        if bool((res.status == RELAXED).any()):
             break
         x = hocbf.rk4_step(sys, x, t, res.u, 0.2)
         t = t + 0.2
     else:
         pytest.fail("the tight bound never made the QP infeasible")
-    first = torch.nonzero(res.status == INFEASIBLE).flatten().tolist()
+    first = torch.nonzero(res.status == RELAXED).flatten().tolist()
     _, strict, x0 = tight_setup("raise")
     with pytest.raises(InfeasibleError, match=rf"{len(first)} of 8 .*states {re.escape(str(first))}"):
         simulate(sys, strict, x0, 0.2, step + 1, check_start=False)
@@ -192,7 +192,7 @@ def test_slack_with_several_rows_reports_per_state():
     t = torch.zeros(2, dtype=F64)
     for solver in ("active-set", "daqp", "piqp"):
         res = SafetyFilter(sys, cbfs, ctrl, solver=solver).filter(x, t)
-        assert res.status.tolist() == [INFEASIBLE, OPTIMAL], solver
+        assert res.status.tolist() == [RELAXED, OPTIMAL], solver
         assert bool((res.u.abs() <= 0.05 + 1e-9).all())
         assert res.slack is not None and float(res.slack[0].max()) > 0 and float(res.slack[1].abs().max()) < 1e-7
     problem = QPProblem(res.u_nominal, res.a, res.b, *(v.expand(2, 2) for v in sys.bounds(x)))

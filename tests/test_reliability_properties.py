@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, assume, given, note, settings
 from hypothesis import strategies as st
 
 import hocbf
-from hocbf import HOCBF, INFEASIBLE, OPTIMAL, Barrier, SafetyFilter, System, ZeroResidual
+from hocbf import HOCBF, RELAXED, OPTIMAL, Barrier, SafetyFilter, System, ZeroResidual
 
 quadprog = pytest.importorskip("quadprog")
 
@@ -74,7 +74,7 @@ def test_filter_solution_satisfies_every_row_it_reports_feasible(case, solver):
             if ref is not None:
                 np.testing.assert_allclose(u, ref, atol=1e-5 * scale)
         else:
-            assert int(res.status[i]) == INFEASIBLE
+            assert int(res.status[i]) == RELAXED
             assert ref is None or (A @ ref - b).min() < 1e-6 * scale  # no point clearly satisfies every row
             assert float(res.slack[i].min()) >= -1e-9
 
@@ -91,7 +91,7 @@ def test_closed_form_filter_is_feasible_exactly_when_the_box_allows(states, r, L
     a, b, uu = res.a[:, 0, 0], res.b[:, 0], res.u[:, 0]
     best = a.abs() * bound  # the most a·u can be with |u| <= bound
     clear = (best - b).abs() > 1e-9 * (1 + b.abs())
-    assert torch.equal((res.status == INFEASIBLE)[clear], (best < b)[clear])
+    assert torch.equal((res.status == RELAXED)[clear], (best < b)[clear])
     ok = res.status == OPTIMAL
     assert bool((a[ok] * uu[ok] >= b[ok] - 1e-9 * (1 + b[ok].abs())).all())
     assert bool((uu.abs() <= bound).all())

@@ -70,7 +70,7 @@ def make_spec(source: SafetyFilter, qp_mode: QPMode) -> StepSpec:
         inputs["r"] = nr
     box = source.system.control_bounds
     return StepSpec(n, m, q, inputs, box[0] if box else None, box[1] if box else None,
-                    fused_qp(source, qp_mode)[0], float(getattr(source.solver, "slack_weight", 1e6)))
+                    fused_qp(source, qp_mode)[0], fused_rho(source.solver))
 
 
 def build_kernel(source: SafetyFilter, stamp: tuple, qp_mode: QPMode, backend: Backend, given: bool) -> Kernel:
@@ -97,3 +97,8 @@ def build_kernel(source: SafetyFilter, stamp: tuple, qp_mode: QPMode, backend: B
     c_fn = c_kernel(spec, step) if backend == "c" else None
     py_fn = py_kernel(spec, step) if backend == "python" else None
     return Kernel(stamp, spec, step, c_fn, py_fn, 0.0)
+
+
+def fused_rho(solver) -> float:
+    """The fused QP's ``rho``: the ``slack`` policy's weight, else ``0`` (least-violation; ``raise`` checks after)."""
+    return float(solver.slack_weight) if getattr(solver, "policy", None) == "slack" else 0.0

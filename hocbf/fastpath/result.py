@@ -7,7 +7,7 @@ import torch
 from torch import Tensor
 
 from ..errors import InfeasibleError
-from ..qp import INFEASIBLE
+from ..qp import OPTIMAL
 from ..safety_filter import FilterResult
 
 
@@ -52,9 +52,9 @@ class FusedResult(FilterResult):
 
 def raise_if_infeasible(status: Tensor, B: int) -> None:
     """The `QPBackend` ``raise`` policy on a fused result."""
-    bad = torch.nonzero(status == INFEASIBLE).flatten()
+    bad = torch.nonzero(status != OPTIMAL).flatten()
     if bad.numel():
         n = bad.numel()
         raise InfeasibleError(
             f"{n} of {B} safety-filter QPs are infeasible (states {bad[:10].tolist()}{'...' if n > 10 else ''}); "
-            "policy='slack' applies a relaxed QP instead")
+            "policy='least-violation' or 'slack' returns a relaxed solution instead")

@@ -4,6 +4,8 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
+import copy
+
 import torch
 from torch import Tensor
 
@@ -58,10 +60,19 @@ def disagreement(source: SafetyFilter, kernel: Kernel, execute: Execute,
     if spec.qp is not None:
         exact = getattr(source.solver, "name", "") in EXACT_SOLVERS
         with torch.no_grad():
-            u = source.solver.solve(QPProblem(k.to(torch.float64), A, b, lb, ub)).u
+            u = _policy_solver(source.solver)(QPProblem(k.to(torch.float64), A, b, lb, ub)).u
         checks.append(("u", got[:, off["u"]:off["u"] + m], u, VALIDATION_TOL if exact else 1e-5))
     for name, g, w, tol in checks:
         err = float(((g - w).abs() / (1 + w.abs())).max())
         if not err <= tol:
             return f"its {name} differs from the autodiff filter's by {err:.3g} on sample states"
     return None
+
+
+def _policy_solver(solver):
+    """The backend as the kernel applies it: ``raise`` is checked after the (least-violation) solve."""
+    if getattr(solver, "policy", None) != "raise":
+        return solver
+    relaxed = copy.copy(solver)
+    relaxed.policy = "least-violation"
+    return relaxed
