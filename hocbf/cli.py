@@ -17,16 +17,22 @@ def _run(args: argparse.Namespace) -> int:
     spec = with_flags(study.config.executor, args.executor, workers=args.workers, address=args.address,
                       cpus_per_task=args.ray_cpus_per_task, gpus_per_task=args.ray_gpus_per_task)
     executor = make_executor(spec)
-    out = Path(args.out) if args.out else study.default_out()
+    out = args.out if args.out is not None else study.default_out()
     try:
-        table = study.run(out, resume=args.resume, progress=not args.no_progress, executor=executor)
+        table = study.run(out, resume=args.resume, progress=not args.no_progress, executor=executor,
+                          overwrite=args.overwrite)
     except KeyboardInterrupt:
         print(f"hocbf run: interrupted; the finished cells are in {out}: add --resume to continue",
               file=sys.stderr)
         return 130
     print(f"{study.config.name}: {len(study.cells)} cell(s) x {len(study.config.evaluation.methods)} method(s) "
-          f"-> {out / 'results.csv'}")
+          f"-> {Path(out) / 'results.csv'}")
     print(format_table(table))
+    failed = list(dict.fromkeys(table.loc[table["status"] != "ok", "cell"])) if "status" in table else []
+    if failed:
+        print(f"hocbf run: {len(failed)} cell(s) failed ({', '.join(failed)}): see the error column of "
+              f"{Path(out) / 'results.csv'}; --resume runs them again", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -83,6 +89,9 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("study", help="the study file, e.g. studies/experiment3.toml")
     run.add_argument("--out", help="output folder (default: runs/<study name>[-quick])")
     run.add_argument("--resume", action="store_true", help="skip the cells already finished in --out")
+    run.add_argument("--overwrite", action="store_true",
+                     help="write into --out even if it holds another study's results or other files (those files "
+                          "are kept, but results.* are replaced)")
     run.add_argument("--executor", choices=("local", "ray"),
                      help="where the cells run: local processes or a Ray cluster (default: the study's [executor] "
                           "kind, else local)")

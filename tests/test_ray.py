@@ -156,9 +156,9 @@ class StopAfter(RayExecutor):
         super().__init__(**kwargs)
         self.n, self.given = n, []
 
-    def run(self, task, config, cells, progress=False):
+    def run(self, task, config, cells, progress=False, stop=None):
         self.given = [c.name for c in cells]
-        outcomes = super().run(task, config, cells, progress)
+        outcomes = super().run(task, config, cells, progress, stop)
         try:
             for i, outcome in enumerate(outcomes):
                 if i == self.n:

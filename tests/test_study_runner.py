@@ -134,12 +134,19 @@ def test_resume_refuses_another_configuration(full_run, tmp_path):
 
 
 def test_fresh_run_replaces_old_results(tmp_path):
-    study = tiny(evaluation={"methods": ["none", "nominal"]}, sweep={"cells": [{"u": 0.7}]})
+    # a fresh run deletes what the last run of the study declared (cell-001 of its two cells), nothing else
+    methods = {"methods": ["none", "nominal"]}
+    tiny(evaluation=methods, sweep={"cells": [{"u": 0.7}, {"u": 0.9}]}).run(tmp_path, progress=False)
+    assert (tmp_path / "trajectories" / "cell-001.npz").exists()
+    study = tiny(evaluation=methods, sweep={"cells": [{"u": 0.7}]})
     first = study.run(tmp_path, progress=False)
-    (tmp_path / "trajectories" / "cell-009.npz").write_bytes(b"stale")
+    assert not (tmp_path / "trajectories" / "cell-001.npz").exists()
     second = study.run(tmp_path, progress=False)
-    assert not (tmp_path / "trajectories" / "cell-009.npz").exists()
     pd.testing.assert_frame_equal(reproducible(first), reproducible(second))
+    (tmp_path / "trajectories" / "cell-009.npz").write_bytes(b"not written by hocbf")
+    with pytest.raises(ConfigError, match=r"holds files that no hocbf run .*trajectories/cell-009.npz"):
+        study.run(tmp_path, progress=False)
+    assert (tmp_path / "trajectories" / "cell-009.npz").read_bytes() == b"not written by hocbf"
 
 
 def test_oracle_filters_on_the_real_model():

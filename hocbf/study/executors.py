@@ -6,9 +6,14 @@ executors. `make_executor` builds one from an `ExecutorSpec` (the ``[executor]``
 """
 from __future__ import annotations
 
+import ctypes
 import dataclasses
 import multiprocessing
+import os
+import signal
 import socket
+import sys
+import threading
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Generator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -26,13 +31,18 @@ CellTask = Callable[[StudyConfig, Cell, bool], R]
 RAY_MISSING = "--executor ray needs Ray, which is not installed: pip install hocbf[ray]"
 
 
+#: how often a waiting driver looks at its stop event (seconds)
+POLL = 0.2
+
+
 class Executor(ABC):
     """Runs cells somewhere and yields their outcomes as they finish."""
 
     @abstractmethod
-    def run(self, task: CellTask[R], config: StudyConfig, cells: Sequence[Cell],
-            progress: bool = False) -> Generator[R, None, None]:
-        """``task(config, cell, ·)`` for every cell of ``cells``; yield each result as it is done (any order)."""
+    def run(self, task: CellTask[R], config: StudyConfig, cells: Sequence[Cell], progress: bool = False,
+            stop: threading.Event | None = None) -> Generator[R, None, None]:
+        """``task(config, cell, ·)`` for every cell of ``cells``; yield each result as it is done (any order).
+        Once ``stop`` is set, start no more cells, yield those that finish, then return."""
 
 
 class LocalExecutor(Executor):
@@ -45,27 +55,34 @@ class LocalExecutor(Executor):
     def __repr__(self) -> str:
         return f"LocalExecutor(workers={self.workers})"
 
-    def run(self, task: CellTask[R], config: StudyConfig, cells: Sequence[Cell],
-            progress: bool = False) -> Generator[R, None, None]:
-        """In order in this process (``workers == 1``), else in a spawn pool, finished ones by cell index."""
+    def run(self, task: CellTask[R], config: StudyConfig, cells: Sequence[Cell], progress: bool = False,
+            stop: threading.Event | None = None) -> Generator[R, None, None]:
+        """In order in this process (``workers == 1``), else in a spawn pool, finished ones by cell index.
+        The workers die with this process (`worker_init`); an error or a second interrupt kills them."""
+        stop = stop or threading.Event()
         if self.workers == 1 or len(cells) <= 1:
             for cell in cells:
+                if stop.is_set():
+                    return
                 yield task(config, cell, progress)
             return
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=min(self.workers, len(cells)), mp_context=ctx,
-                                 initializer=_one_thread) as pool:
+        pool = ProcessPoolExecutor(max_workers=min(self.workers, len(cells)), mp_context=ctx,
+                                   initializer=worker_init, initargs=(os.getpid(),))
+        try:
             index = {pool.submit(task, config, cell, False): cell.index for cell in cells}
             pending = set(index)
-            try:
-                while pending:
-                    finished, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for future in sorted(finished, key=index.__getitem__):
+            while pending:
+                if stop.is_set():  # the running cells finish; the queued ones never start
+                    pending = {f for f in pending if not f.cancel()}
+                finished, pending = wait(pending, timeout=POLL, return_when=FIRST_COMPLETED)
+                for future in sorted(finished, key=index.__getitem__):
+                    if not future.cancelled():
                         yield future.result()
-            except BaseException:
-                for future in pending:
-                    future.cancel()
-                raise
+        except BaseException:
+            kill_workers(pool)
+            raise
+        pool.shutdown(wait=True)
 
 
 class RayExecutor(Executor):
@@ -86,9 +103,10 @@ class RayExecutor(Executor):
         return (f"RayExecutor(address={self.address!r}, cpus_per_task={self.cpus_per_task:g}, "
                 f"gpus_per_task={self.gpus_per_task:g})")
 
-    def run(self, task: CellTask[R], config: StudyConfig, cells: Sequence[Cell],
-            progress: bool = False) -> Generator[R, None, None]:
-        """Submit every cell at once; yield results as `ray.wait` returns them; cancel the rest on any error."""
+    def run(self, task: CellTask[R], config: StudyConfig, cells: Sequence[Cell], progress: bool = False,
+            stop: threading.Event | None = None) -> Generator[R, None, None]:
+        """Submit every cell at once; yield results as `ray.wait` returns them; cancel the rest on any error
+        (``stop`` set: once the cells already running finish, or at once, as Ray cannot tell them apart)."""
         import ray
 
         if not cells:
@@ -100,9 +118,12 @@ class RayExecutor(Executor):
                                       name=f"hocbf {config.name} {cell.name}").remote(task, config_ref, cell)
                        for cell in cells]
             try:
-                while pending:
-                    ready, pending = ray.wait(pending, num_returns=1)
-                    yield ray.get(ready[0])
+                while pending and not (stop is not None and stop.is_set()):
+                    ready, pending = ray.wait(pending, num_returns=1, timeout=POLL)
+                    if ready:
+                        yield ray.get(ready[0])
+                for ref in pending:
+                    ray.cancel(ref, force=True)
             except BaseException:
                 for ref in pending:
                     ray.cancel(ref, force=True)
@@ -149,6 +170,32 @@ def _ray_cell(task: CellTask[R], config: StudyConfig, cell: Cell) -> R:
 
 def _one_thread() -> None:
     torch.set_num_threads(1)
+
+
+#: prctl(2) option: the signal this process gets when its parent dies (Linux)
+PR_SET_PDEATHSIG = 1
+
+
+def worker_init(parent: int) -> None:
+    """A local worker: one torch thread; SIGKILL when the driver ``parent`` dies (Linux); deaf to SIGINT (the
+    driver decides what an interrupt stops)."""
+    _one_thread()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform.startswith("linux"):
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
+    if os.getppid() != parent:  # the driver died before prctl took hold
+        os._exit(1)
+
+
+def kill_workers(pool: ProcessPoolExecutor) -> None:
+    """Stop ``pool`` now: cancel what is queued and SIGKILL every worker (a running cell is lost)."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())  # no public handle on the workers
+    pool.shutdown(wait=False, cancel_futures=True)
+    for process in processes:
+        if process.is_alive():
+            process.kill()
+    for process in processes:
+        process.join(timeout=5)
 
 
 def make_executor(spec: ExecutorSpec) -> Executor:

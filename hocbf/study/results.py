@@ -3,7 +3,8 @@
     OUT/study.json                 what ran: study name, source, fingerprint, the (quick-merged) TOML
     OUT/results.csv, .parquet      one row per (cell, method), rewritten after each cell
     OUT/trajectories/cell-NNN.npz  the rollouts of cell NNN per method (for `hocbf plot`)
-    OUT/figures/                   written by `hocbf plot`
+    OUT/figures/                   written by `hocbf plot` (listed in the manifest's ``figures``)
+    OUT/.hocbf.lock                the lock of the run writing there (`hocbf.study.folder`)
 """
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import io
 import json
 import os
 import tempfile
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -75,11 +76,30 @@ def read_results(out: Path) -> pd.DataFrame | None:
                           "run every cell again, or pick another --out") from exc
 
 
-def write_manifest(out: Path, config: StudyConfig) -> None:
-    """``OUT/study.json``: what produced the results."""
+def study_files(config: StudyConfig) -> list[str]:
+    """Every file a run of ``config`` may write in ``OUT`` (relative POSIX paths), declared before it is written."""
+    cells = [trajectory_path(Path(), cell.index).as_posix() for cell in config.cells]
+    return [MANIFEST, CSV, PARQUET, *cells]
+
+
+def write_manifest(out: Path, config: StudyConfig, figures: Sequence[str] = ()) -> None:
+    """``OUT/study.json``: what produced the results, and the files it writes (``figures``: from `hocbf plot`)."""
     data = {"study": config.name, "source": config.source, "fingerprint": config.fingerprint,
-            "quick": config.quick, "hocbf": __version__, "config": config.raw}
+            "quick": config.quick, "hocbf": __version__, "config": config.raw, "files": study_files(config),
+            "figures": sorted(figures)}
+    _dump_manifest(out, data)
+
+
+def _dump_manifest(out: Path, data: Mapping[str, Any]) -> None:
     atomic_write(out / MANIFEST, lambda fh: json.dump(data, fh, indent=1, sort_keys=True, default=str), binary=False)
+
+
+def record_figures(out: Path, paths: Sequence[Path]) -> None:
+    """Add the figure files ``paths`` (under ``out``) to the manifest, so that a fresh run deletes them."""
+    manifest = read_manifest(out) or {}
+    rel = {Path(p).resolve().relative_to(Path(out).resolve()).as_posix() for p in paths}
+    old = manifest.get("figures")
+    _dump_manifest(out, {**manifest, "figures": sorted(rel | set(old if isinstance(old, list) else []))})
 
 
 def read_manifest(out: Path) -> dict[str, Any] | None:
@@ -88,9 +108,12 @@ def read_manifest(out: Path) -> dict[str, Any] | None:
     if not path.exists():
         return None
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path} is not valid JSON ({exc}); it is written by `hocbf run`") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path} is not a hocbf manifest (a JSON object); it is written by `hocbf run`")
+    return data
 
 
 def trajectory_path(out: Path, cell_index: int) -> Path:

@@ -1,11 +1,13 @@
 """`Study.run`: for each sweep cell train the residuals, evaluate every method on the same seeded starts,
-and record one row per (cell, method); results are rewritten after each cell, ``resume`` skips finished ones."""
+and record one row per (cell, method); results are rewritten after each cell, ``resume`` skips finished ones.
+A cell that raises is recorded as failed (``status``, ``error``) and the others still run."""
 from __future__ import annotations
 
 import contextlib
 import dataclasses
-import shutil
 import time
+import traceback
+import warnings
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,19 +18,26 @@ import pandas as pd
 import torch
 from tqdm.auto import tqdm
 
-from ..errors import ConfigError
+from ..errors import ConfigError, HocbfError
 from ..simulate import Trajectory, simulate
-from . import results
+from . import folder, results
 from .config import Cell, StudyConfig, load_study
 from .executors import Executor, make_executor
+from .interrupt import graceful_stop
 from .methods import METHODS, Training
 from .scene import Scene, build_scene
 from .training import Trained, train, train_config
 
 
+#: the ``status`` of a row whose cell finished, and of one whose cell raised (its ``error`` says what)
+OK, FAILED = "ok", "failed"
+#: the integer columns of the table (nullable where a cell failed)
+COUNTS = ("trajectories", "unsafe", "qp_infeasible", "qp_infeasible_steps")
+
+
 @dataclass
 class CellOutcome:
-    """One finished cell: its rows (one per method) and the rollouts per method for the figures."""
+    """One finished cell: its rows (one per method) and the rollouts per method for the figures (none if failed)."""
 
     cell: Cell
     rows: list[dict[str, Any]]
@@ -69,10 +78,7 @@ def summarize(scene: Scene, method: str, traj: Trajectory, trained: Trained | No
     safe = min_h >= 0.0  # strict: any h < 0 is a collision
     tol = traj.safe_within(cfg.evaluation.tolerance)
     nominal = scene.nominal.params
-    row: dict[str, Any] = {"study": cfg.name, "cell": cell.name}
-    if cfg.scenarios:
-        row["scenario"] = cell.scenario
-    row["method"] = method
+    row = _key_columns(cfg, cell, method)
     for axis in cfg.axes:
         row[axis] = float(cell.params.get(axis, nominal[axis]))
     n = traj.batch
@@ -91,8 +97,36 @@ def summarize(scene: Scene, method: str, traj: Trajectory, trained: Trained | No
         "eval_seconds": seconds,
         "residual_rmse": trained.rmse if trained is not None else float("nan"),
         "margin": float("nan") if trained is None else (trained.margin if method == "learned" else 0.0),
+        "status": OK, "error": "",
     })
     return row
+
+
+def _key_columns(config: StudyConfig, cell: Cell, method: str) -> dict[str, Any]:
+    """The identifying columns of a row: study, cell, scenario, method and the swept values of the cell."""
+    row: dict[str, Any] = {"study": config.name, "cell": cell.name}
+    if config.scenarios:
+        row["scenario"] = cell.scenario
+    row["method"] = method
+    return row
+
+
+def failed_outcome(config: StudyConfig, cell: Cell, exc: BaseException) -> CellOutcome:
+    """The rows of a cell that raised ``exc``: one per method, ``status = "failed"``, the error and where."""
+    frame = traceback.extract_tb(exc.__traceback__)[-1:] if exc.__traceback__ else []
+    where = f" (at {Path(frame[0].filename).name}:{frame[0].lineno} in {frame[0].name})" if frame else ""
+    error = f"{type(exc).__name__}: {exc}{where}"
+    rows = [{**_key_columns(config, cell, m), **{a: float(cell.params.get(a, config.system.params.get(a, float("nan")))) for a in config.axes},
+             "status": FAILED, "error": error} for m in config.evaluation.methods]
+    return CellOutcome(cell, rows, {})
+
+
+def run_cell_or_fail(config: StudyConfig, cell: Cell, progress: bool = False) -> CellOutcome:
+    """`run_cell`, or the failed rows of ``cell`` when it raises (an interrupt still propagates)."""
+    try:
+        return run_cell(config, cell, progress)
+    except Exception as exc:
+        return failed_outcome(config, cell, exc)
 
 
 def _arrays(traj: Trajectory) -> dict[str, np.ndarray]:
@@ -140,19 +174,51 @@ class Study:
         self.config = config
 
     def check(self) -> None:
-        """Build every cell's objects and training settings once, so that a bad plugin argument or
-        ``[train]`` value fails now, naming the file, not after hours of finished cells."""
+        """Build every cell's objects, evaluate its real dynamics at the evaluation starts, and the training
+        settings once, so that a bad plugin argument, ``[train]`` value or cell parameter fails now, naming
+        the file, the cell and its keys, not after hours of finished cells; warn of a cell whose every
+        evaluation start is inside an obstacle."""
+        folder.check_name(self.config.name, self.config.source)
         needed = list(dict.fromkeys(METHODS[m].training for m in self.config.evaluation.methods
                                     if METHODS[m].training is not None))
-        firsts = {cell.scenario: cell for cell in reversed(self.cells)}  # the first cell of each scenario
-        for cell in firsts.values():
+        checked: set[str | None] = set()
+        for cell in self.cells:
             scene = build_scene(self.config, cell)
+            self._check_cell(scene)
+            if cell.scenario in checked:
+                continue
+            checked.add(cell.scenario)
             for training in needed:
                 try:
                     train_config(scene, training)
                 except ImportError:
                     raise ConfigError(f"{self.config.source}: methods {list(self.config.evaluation.methods)} need "
                                       "hocbf.learning, which is not installed") from None
+
+    def _check_cell(self, scene: Scene) -> None:
+        """The real system of the cell gives finite dynamics at the starts; not every start is unsafe."""
+        cfg, cell = self.config, scene.cell
+        keys = ", ".join(f"{k} = {v!r}" for k, v in cell.params.items()) or "no parameter changed"
+        where = f"{cfg.source}: sweep cell {cell.name!r} ({keys})"
+        try:
+            with torch.no_grad():
+                x0 = evaluation_starts(scene)
+                t0 = torch.full((x0.shape[0],), cfg.integration.t0, dtype=x0.dtype)
+                u0 = torch.zeros(x0.shape[0], scene.real.control_dim, dtype=x0.dtype)
+                dx = scene.real.dynamics(x0, t0, u0)
+                h0 = torch.stack([b.h(x0, t0) for b in scene.barriers], 1)
+        except HocbfError as exc:
+            raise ConfigError(f"{where}: {type(exc).__name__}: {exc}") from exc
+        except Exception as exc:  # a plugin's own arithmetic (L = 0: ZeroDivisionError)
+            raise ConfigError(f"{where}: the real system fails: {type(exc).__name__}: {exc}") from exc
+        if not torch.isfinite(dx).all():
+            raise ConfigError(f"{where}: the real system's dynamics are not finite at the evaluation starts")
+        inside = (h0 < 0).any(1)
+        if bool(inside.all()):
+            labels = [s.label for s in cfg.barriers_of(cell)]
+            warnings.warn(f"{where}: every one of the {len(inside)} evaluation starts is inside an obstacle "
+                          f"({', '.join(labels)}: h < 0 at t0); every method will count them unsafe: move "
+                          "[sampler] or the barriers", stacklevel=3)
 
     @classmethod
     def from_file(cls, path: str | Path, quick: bool = False) -> Study:
@@ -165,44 +231,61 @@ class Study:
     def cells(self) -> tuple[Cell, ...]:
         return self.config.cells
 
-    def default_out(self) -> Path:
-        """``runs/<study name>`` (``-quick`` appended for a quick run)."""
-        return Path("runs") / (self.config.name + ("-quick" if self.config.quick else ""))
+    def default_out(self, root: str | Path = "runs") -> Path:
+        """``runs/<study name>`` (``-quick`` appended for a quick run); never outside ``root``."""
+        folder.check_name(self.config.name, self.config.source)
+        return folder.inside(Path(root), Path(root) / (self.config.name + ("-quick" if self.config.quick else "")))
 
     def run(self, out: str | Path | None = None, resume: bool = False, workers: int | None = None,
-            progress: bool = True, executor: Executor | None = None) -> pd.DataFrame:
+            progress: bool = True, executor: Executor | None = None, overwrite: bool = False) -> pd.DataFrame:
         """Run every cell not finished yet on ``executor`` (default: the study's ``[executor]``, with ``workers``
-        local processes if given); rewrite ``OUT/results.*`` after each; return the whole table."""
+        local processes if given); rewrite ``OUT/results.*`` after each; return the whole table.
+
+        ``OUT`` must be new, empty, or hold this study's files only (``overwrite``: write there anyway); one
+        run at a time. SIGINT/SIGTERM: the running cells finish and are kept, then `KeyboardInterrupt`."""
         if executor is None:
             spec = self.config.executor
             executor = make_executor(spec if workers is None else dataclasses.replace(spec, kind="local",
                                                                                       workers=workers))
         elif workers is not None:
             raise ConfigError(f"give workers or executor, not both (workers={workers}, executor={executor!r})")
+        if isinstance(out, str) and not out.strip():
+            raise ConfigError(f"--out {out!r} is empty: give a folder, or leave --out out for "
+                              f"{self.default_out()}")
         out = Path(out) if out is not None else self.default_out()
-        done = self._prepare(out, resume)
-        todo = [c for c in self.cells if c.name not in done]
-        bar = tqdm(total=len(self.cells), initial=len(self.cells) - len(todo), desc=self.config.name,
-                   disable=not progress, unit="cell", position=0)
-        outcomes = executor.run(run_cell, self.config, todo, progress)
-        try:
-            for outcome in outcomes:
-                results.save_trajectories(out, outcome.cell.index, outcome.trajectories)
-                done[outcome.cell.name] = outcome.rows
-                results.write_results(self._table(done), out)
-                bar.update()
-        finally:
-            outcomes.close()  # a failure here stops the cells still running there
-            bar.close()
+        results.prepare_folder(out)
+        with folder.locked(out), graceful_stop() as stop:
+            done = self._prepare(out, resume, overwrite)
+            todo = [c for c in self.cells if c.name not in done]
+            bar = tqdm(total=len(self.cells), initial=len(self.cells) - len(todo), desc=self.config.name,
+                       disable=not progress, unit="cell", position=0)
+            outcomes = executor.run(run_cell_or_fail, self.config, todo, progress, stop=stop)
+            try:
+                for outcome in outcomes:
+                    if outcome.trajectories:
+                        results.save_trajectories(out, outcome.cell.index, outcome.trajectories)
+                    else:
+                        results.trajectory_path(out, outcome.cell.index).unlink(missing_ok=True)
+                        warnings.warn(f"{self.config.name}: cell {outcome.cell.name!r} failed: "
+                                      f"{outcome.rows[0]['error']}", stacklevel=2)
+                    done[outcome.cell.name] = outcome.rows
+                    results.write_results(self._table(done), out)
+                    bar.update()
+            finally:
+                outcomes.close()  # a failure here stops the cells still running there
+                bar.close()
+            if stop.is_set():
+                raise KeyboardInterrupt
         return self._table(done)
 
-    def _prepare(self, out: Path, resume: bool) -> dict[str, list[dict[str, Any]]]:
-        """Check or reset ``out``; the rows of cells already finished there (``resume``)."""
-        results.prepare_folder(out)
+    def _prepare(self, out: Path, resume: bool, overwrite: bool) -> dict[str, list[dict[str, Any]]]:
+        """Check ``out`` is ours, then continue it (``resume``) or delete what the last run there wrote; the rows
+        of the cells already finished."""
+        manifest = folder.claim(out, self.config.name, resume, overwrite)
         done: dict[str, list[dict[str, Any]]] = {}
-        manifest = results.read_manifest(out)
+        figures: list[str] = []
         if resume and manifest is not None:
-            if manifest.get("fingerprint") != self.config.fingerprint:
+            if not self._same_results(manifest):
                 raise ConfigError(
                     f"{out} holds results of another configuration of study {manifest.get('study')!r} "
                     f"(from {manifest.get('source')}, quick={manifest.get('quick')}); --resume continues only the "
@@ -212,14 +295,23 @@ class Study:
                 names = {c.name for c in self.cells}
                 want = set(self.config.evaluation.methods)
                 for name, group in table.groupby("cell", sort=False):
-                    if name in names and set(group["method"]) == want:
+                    ok = "status" not in group or (group["status"] == OK).all()
+                    if name in names and set(group["method"]) == want and ok:
                         done[name] = group.to_dict("records")
-        elif not resume:
-            for name in (results.CSV, results.PARQUET):
-                (out / name).unlink(missing_ok=True)
-            shutil.rmtree(out / results.TRAJECTORIES, ignore_errors=True)
-        results.write_manifest(out, self.config)
+            figures = [f for f in manifest.get("figures", []) if isinstance(f, str)]
+        else:
+            folder.clean(out, manifest)
+        results.write_manifest(out, self.config, figures)
         return done
+
+    def _same_results(self, manifest: dict[str, Any]) -> bool:
+        """Whether ``manifest`` describes a run of this configuration (``study.description`` aside)."""
+        if manifest.get("fingerprint") == self.config.fingerprint:
+            return True
+        raw = manifest.get("config")
+        if not isinstance(raw, dict) or manifest.get("quick") != self.config.quick:
+            return False
+        return _results_key(dataclasses.replace(self.config, raw=raw)) == _results_key(self.config)
 
     def _table(self, done: dict[str, list[dict[str, Any]]]) -> pd.DataFrame:
         """The finished rows in sweep order, methods in the study's order."""
@@ -229,6 +321,16 @@ class Study:
         table = pd.DataFrame(rows)
         if not rows:
             return table
-        for col in ("trajectories", "unsafe", "qp_infeasible", "qp_infeasible_steps"):
-            table[col] = table[col].astype("int64")
-        return table
+        for col in COUNTS:
+            if col in table:
+                table[col] = table[col].astype("int64" if table[col].notna().all() else "Int64")
+        tail = [c for c in ("status", "error") if c in table]
+        return table[[c for c in table.columns if c not in tail] + tail]
+
+
+def _results_key(config: StudyConfig) -> str:
+    """The fingerprint of ``config`` without ``study.description`` (which changes no number)."""
+    raw = dict(config.raw)
+    if isinstance(raw.get("study"), dict):
+        raw["study"] = {k: v for k, v in raw["study"].items() if k != "description"}
+    return dataclasses.replace(config, raw=raw).fingerprint
