@@ -17,11 +17,12 @@ import threading
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Generator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any, TypeVar
 
 import torch
 
-from ..errors import ConfigError
+from ..errors import ConfigError, HocbfError
 from .config import Cell, ExecutorSpec, StudyConfig
 
 R = TypeVar("R")
@@ -29,6 +30,10 @@ R = TypeVar("R")
 CellTask = Callable[[StudyConfig, Cell, bool], R]
 
 RAY_MISSING = "--executor ray needs Ray, which is not installed: pip install hocbf[ray]"
+
+
+class WorkerDied(HocbfError, RuntimeError):
+    """A local worker process ended without returning its cell (a signal, the out-of-memory killer)."""
 
 
 #: how often a waiting driver looks at its stop event (seconds)
@@ -71,14 +76,20 @@ class LocalExecutor(Executor):
                                    initializer=worker_init, initargs=(os.getpid(),))
         try:
             index = {pool.submit(task, config, cell, False): cell.index for cell in cells}
+            cells_by = {cell.index: cell for cell in cells}
             pending = set(index)
             while pending:
                 if stop.is_set():  # the running cells finish; the queued ones never start
                     pending = {f for f in pending if not f.cancel()}
                 finished, pending = wait(pending, timeout=POLL, return_when=FIRST_COMPLETED)
                 for future in sorted(finished, key=index.__getitem__):
-                    if not future.cancelled():
-                        yield future.result()
+                    if future.cancelled():
+                        continue
+                    if isinstance(future.exception(), BrokenProcessPool):
+                        raise WorkerDied(f"a worker process died (killed, or out of memory) while running cell "
+                                         f"{cells_by[index[future]].name!r}; the cells finished before are kept: "
+                                         "--resume runs the rest") from None
+                    yield future.result()
         except BaseException:
             kill_workers(pool)
             raise
@@ -177,10 +188,11 @@ PR_SET_PDEATHSIG = 1
 
 
 def worker_init(parent: int) -> None:
-    """A local worker: one torch thread; SIGKILL when the driver ``parent`` dies (Linux); deaf to SIGINT (the
-    driver decides what an interrupt stops)."""
+    """A local worker: one torch thread; SIGKILL when the driver ``parent`` dies (Linux); deaf to SIGINT and
+    SIGTERM (sent to the whole process group by a terminal or `timeout`: the driver decides what they stop)."""
     _one_thread()
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
     if sys.platform.startswith("linux"):
         ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
     if os.getppid() != parent:  # the driver died before prctl took hold
