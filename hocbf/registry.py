@@ -2,11 +2,16 @@
 from __future__ import annotations
 
 import difflib
+import warnings
 from dataclasses import dataclass
 from importlib import metadata
 from typing import Any
 
 from .errors import ConfigError, HocbfError, UnknownPluginError
+
+class PluginConflictWarning(UserWarning):
+    """Two installed distributions declare the same plugin name in one group."""
+
 
 GROUPS = ("systems", "barriers", "controllers", "solvers", "class_k", "residuals")
 
@@ -43,11 +48,17 @@ def _check_group(group: str) -> None:
 
 def _from_entry_points(group: str) -> dict[str, PluginInfo]:
     if group not in _entry_points:
-        found = {}
+        found: dict[str, PluginInfo] = {}
         for ep in metadata.entry_points(group=f"hocbf.{group}"):
             dist = getattr(ep, "dist", None)
             where = f"{dist.name} {dist.version}" if dist is not None else "entry point"
-            found[ep.name] = PluginInfo(group, ep.name, f"{where}: {ep.value}", entry_point=ep)
+            info = PluginInfo(group, ep.name, f"{where}: {ep.value}", entry_point=ep)
+            if ep.name in found and found[ep.name].origin != info.origin:
+                warnings.warn(f"two packages register {group} plugin {ep.name!r}: {found[ep.name].origin} and "
+                              f"{info.origin}; using the first (uninstall one, or rename its entry point)",
+                              PluginConflictWarning, stacklevel=3)
+                continue
+            found[ep.name] = info
         _entry_points[group] = found
     return _entry_points[group]
 

@@ -1,6 +1,8 @@
 """fit_log: residuals from a robot's log (no simulator in the loop), and malformed logs named by row and column."""
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -100,3 +102,57 @@ def test_too_short_and_missing_logs(tmp_path):
         fit_log(tmp_path / "nope.csv", nominal, cbf)
     with pytest.raises(LogError, match="too short"):
         fit_log(robot_log(runs=1, steps=30).iloc[:2], nominal, cbf, config=TrainConfig(epochs=1))
+
+
+def test_out_is_checked_before_training(tmp_path, monkeypatch):
+    from hocbf.errors import ConfigError
+    from hocbf.learning import fit as fit_module
+
+    assert fit_module.checkpoint_path(str(tmp_path / "ck") + "/") == tmp_path / "ck" / "residuals.pt"
+    assert fit_module.checkpoint_path(tmp_path) == tmp_path / "residuals.pt"  # an existing folder
+    assert not (tmp_path / "ck").exists()  # made only when the checkpoint is written
+    (tmp_path / "file").write_text("x")
+    monkeypatch.setattr(fit_module, "read_log", lambda *a, **k: pytest.fail("trained before checking --out"))
+    nominal = hocbf.make_system("unicycle")
+    bar = hocbf.make_barrier("circle", center=(0.0, 0.0), radius=1.0)
+    for out, match in [(tmp_path / "file" / "ck.pt", "cannot be written"), ("", "is empty")]:
+        with pytest.raises(ConfigError, match=match):
+            fit_log(tmp_path / "log.csv", nominal, bar, K=[1, 6], out=out)
+    locked = tmp_path / "ro"
+    locked.mkdir()
+    locked.chmod(0o500)
+    try:
+        if not os.access(locked, os.W_OK):  # root writes anywhere
+            with pytest.raises(ConfigError, match="cannot be written"):
+                fit_log(tmp_path / "log.csv", nominal, bar, K=[1, 6], out=locked / "ck.pt")
+    finally:
+        locked.chmod(0o700)
+
+
+def test_log_rows_pad_to_twice_the_log_at_most_and_match_one_run_at_a_time(monkeypatch):
+    from hocbf import HOCBF
+    from hocbf.learning import fit as fit_module
+    from hocbf.learning.fit import Log, log_buffer
+    from hocbf.learning.targets import differentiate
+
+    rng = np.random.default_rng(0)
+    lengths = np.r_[400, rng.integers(8, 12, 300)]  # one long run and many short ones
+    run = np.repeat(np.arange(len(lengths)), lengths)
+    t = np.concatenate([np.arange(n) * 0.1 for n in lengths])
+    log = Log(t, rng.normal(size=(len(run), 3)) + 2.0, rng.normal(size=(len(run), 2)), run)
+    cbf = HOCBF.exponential(hocbf.make_barrier("circle", center=(0.0, 0.0), radius=1.0),
+                            hocbf.make_system("unicycle"), [1.0, 6.0])
+    padded = []
+    monkeypatch.setattr(fit_module, "differentiate", lambda h, *a, **k: (padded.append(h.size), differentiate(h, *a, **k))[1])
+    buffer = log_buffer(log, [cbf], TrainConfig())
+    assert sum(padded) <= 2 * len(run)  # not runs x the longest run (301 x 400)
+    # the reference: each run differentiated alone, in log order
+    diff = TrainConfig().differentiator()
+    ref = []
+    for r, n in enumerate(lengths):
+        sel = run == r
+        h = cbf.barrier.h(torch.from_numpy(log.x[sel]), torch.from_numpy(log.t[sel])).numpy()[None]
+        ref.append(differentiate(h, log.t[sel][None], log.u[sel][None, :-1], np.array([n - 1]), 2, diff).derivs)
+    ref = np.concatenate(ref)
+    assert len(buffer) == len(ref)
+    assert np.allclose(buffer._data["targets"][: len(ref)], ref, rtol=0, atol=1e-12)

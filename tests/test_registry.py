@@ -95,3 +95,22 @@ def test_parameter_names_may_not_shadow_methods():
     with pytest.raises(ConfigError, match=r"\['g'\] shadow System attributes"):
         class Bad(System):
             state_dim, control_dim, defaults = 1, 1, {"g": 9.81}
+
+
+def test_two_packages_registering_one_name_warn_naming_both(monkeypatch):
+    from types import SimpleNamespace
+
+    from hocbf import registry
+
+    def ep(dist: str, value: str) -> SimpleNamespace:
+        return SimpleNamespace(name="twin", value=value, dist=SimpleNamespace(name=dist, version="1.0"),
+                               load=lambda: (lambda **kw: value))
+
+    eps = [ep("first-pkg", "first_pkg:Twin"), ep("second-pkg", "second_pkg:Twin")]
+    monkeypatch.setattr(registry.metadata, "entry_points", lambda group: eps if group == "hocbf.systems" else [])
+    monkeypatch.setattr(registry, "_entry_points", {})
+    with pytest.warns(registry.PluginConflictWarning,
+                      match=r"'twin': first-pkg 1.0: first_pkg:Twin and second-pkg 1.0: second_pkg:Twin; using the first"):
+        found = registry.plugins("systems")
+    assert found["twin"].origin == "first-pkg 1.0: first_pkg:Twin"
+    assert registry.lookup("systems", "twin")() == "first_pkg:Twin"

@@ -7,8 +7,10 @@ and the held-out runs (or, for a single run, held-out segments) give the RMSE an
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
+import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,7 +27,7 @@ from hocbf.system import System
 
 from .buffer import ReplayBuffer
 from .checkpoint import save_residuals
-from .targets import differentiate
+from .targets import Targets, differentiate
 from .trainer import TrainConfig, finish, fit_residual, new_residual, training_context
 
 if TYPE_CHECKING:
@@ -131,33 +133,55 @@ def read_log(log: str | os.PathLike | pd.DataFrame, system: System, *, time: str
     return Log(t, x, u, run_ids.astype(np.int64))
 
 
+def run_bounds(run: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The first row and the length of each run, ``(B,)`` each (runs are contiguous, as `read_log` checks)."""
+    first = np.flatnonzero(np.r_[True, run[1:] != run[:-1]]) if len(run) else np.zeros(0, dtype=np.int64)
+    return first, np.diff(np.r_[first, len(run)])
+
+
+def _bucket_targets(log: Log, cbf: HOCBF, diff: Any, first: np.ndarray, lengths: np.ndarray,
+                    runs: np.ndarray) -> Targets:
+    """`differentiate` on the runs ``runs`` (lengths within a factor 2), padded to the longest of them; ``state``
+    indexes the whole log's runs."""
+    T1 = int(lengths[runs].max())
+    offsets = np.arange(T1)
+    active = offsets[None, :] < lengths[runs, None]  # (B, T1)
+    rows = np.where(active, first[runs, None] + offsets[None, :], 0)
+    last = log.t[first[runs] + lengths[runs] - 1]
+    t = np.where(active, log.t[rows], last[:, None] + offsets[None, :] - lengths[runs, None] + 1)  # padding: unused
+    x = np.where(active[..., None], log.x[rows], 0.0)
+    u = np.where(active[..., None], log.u[rows], 0.0)
+    B = len(runs)
+    h = cbf.barrier.h(torch.from_numpy(x.reshape(B * T1, -1)), torch.from_numpy(t.reshape(-1))).reshape(B, T1)
+    targets = differentiate(h.numpy(), t, u[:, :-1], lengths[runs] - 1, cbf.relative_degree, diff)
+    targets.state = runs[targets.state]
+    return targets
+
+
 def log_buffer(log: Log, cbfs: Sequence[HOCBF], config: TrainConfig, segments: int = 8) -> ReplayBuffer:
-    """The measured rows of every barrier; a single run is cut into ``segments`` pseudo-runs for held-out splits."""
+    """The measured rows of every barrier; a single run is cut into ``segments`` pseudo-runs for held-out splits.
+
+    Runs are differentiated in groups of lengths within a factor 2 (memory: at most twice the log's rows),
+    and the rows kept in log order (by run, then step)."""
     buffer = ReplayBuffer(config.capacity, config.seed)
     diff = config.differentiator()
-    runs = np.unique(log.run)
-    lengths = np.array([int((log.run == r).sum()) for r in runs])
-    B, T1 = len(runs), int(lengths.max())
-    pad = lambda a: np.full((B, T1, *a.shape[1:]), np.nan)  # noqa: E731
-    t, x, u = pad(log.t), pad(log.x), pad(log.u)
-    for b, r in enumerate(runs):
-        sel = log.run == r
-        t[b, : lengths[b]], x[b, : lengths[b]], u[b, : lengths[b]] = log.t[sel], log.x[sel], log.u[sel]
-        t[b, lengths[b] :] = log.t[sel][-1] + np.arange(1, T1 - lengths[b] + 1)  # padding, never used
-    xt = torch.from_numpy(np.nan_to_num(x).reshape(B * T1, -1))
-    tt = torch.from_numpy(t.reshape(-1))
+    first, lengths = run_bounds(log.run)
+    groups = np.ceil(np.log2(np.maximum(lengths, 1))).astype(np.int64)
     for i, cbf in enumerate(cbfs):
-        h = cbf.barrier.h(xt, tt).reshape(B, T1).numpy()
-        targets = differentiate(h, t, np.nan_to_num(u[:, :-1]), lengths - 1, cbf.relative_degree, diff)
+        parts = [_bucket_targets(log, cbf, diff, first, lengths, np.flatnonzero(groups == g))
+                 for g in np.unique(groups)]
+        order = np.lexsort((np.concatenate([p.step for p in parts]), np.concatenate([p.state for p in parts])))
+        targets = Targets(**{f.name: np.concatenate([getattr(p, f.name) for p in parts])[order]
+                             for f in dataclasses.fields(Targets)})
         if len(targets) == 0:
             need = 2 * diff.reach(cbf.relative_degree) + 1
             raise LogError(f"the log's runs are too short to differentiate: at least {need} rows per run are "
                            f"needed for relative degree {cbf.relative_degree}")
         group = targets.state
-        if B == 1:  # one recording: contiguous segments stand in for runs
-            group = np.minimum(targets.step * segments // max(1, T1), segments - 1)
-        xs, ts = x[targets.state, targets.step], t[targets.state, targets.step]
-        buffer.add(xs, ts, targets.u, targets.derivs, targets.h, i, group, targets.u_lower)
+        if len(first) == 1:  # one recording: contiguous segments stand in for runs
+            group = np.minimum(targets.step * segments // max(1, int(lengths[0])), segments - 1)
+        where = first[targets.state] + targets.step
+        buffer.add(log.x[where], log.t[where], targets.u, targets.derivs, targets.h, i, group, targets.u_lower)
     return buffer
 
 
@@ -176,6 +200,32 @@ def _as_cbfs(system: System, barriers: Any, K: Sequence[float] | None) -> list[H
     if not out:
         raise ConfigError("fit_log needs at least one barrier")
     return out
+
+
+def checkpoint_path(out: str | os.PathLike | None) -> Path:
+    """Where `fit_log` writes: ``out`` (default ``residuals.pt``; a folder, or a path ending in ``/``: the file
+    ``residuals.pt`` in it), checked writable now, before any training."""
+    if out is not None and not str(out).strip():
+        raise ConfigError("fit_log: out (--out) is empty: give the checkpoint's path, e.g. residuals.pt")
+    text = str(out) if out is not None else "residuals.pt"
+    path = Path(text)
+    if text.endswith(("/", os.sep)) or path.is_dir():
+        path = path / "residuals.pt"
+    if path.is_dir():
+        raise ConfigError(f"fit_log: out (--out) {path} is a folder; give a file name")
+    folder = path.parent
+    while not folder.exists() and folder != folder.parent:  # the checkpoint's folders are made when it is written
+        folder = folder.parent
+    try:
+        if not folder.is_dir():
+            raise NotADirectoryError(f"{folder} is a file")
+        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=folder)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ConfigError(f"fit_log: out (--out) {path} cannot be written ({exc.strerror or exc}); pick another "
+                          "path") from None
+    return path
 
 
 def fit_log(log: str | os.PathLike | pd.DataFrame, system: System | SafetyFilter,
@@ -203,7 +253,7 @@ def fit_log(log: str | os.PathLike | pd.DataFrame, system: System | SafetyFilter
     if barriers is None:
         raise ConfigError("fit_log needs the barriers (HOCBFs, or barriers with K) or a SafetyFilter")
     config = config or TrainConfig()
-    out = Path(out) if out is not None else Path("residuals.pt")
+    out = checkpoint_path(out)
     cbfs = _as_cbfs(system, barriers, K)
     for cbf in cbfs:
         if cbf.system is not system and (cbf.system.name != system.name or cbf.system.params != system.params):

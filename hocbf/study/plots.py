@@ -240,4 +240,5 @@ def plot_run(out: Path, formats: Sequence[str] = ("png", "pdf")) -> list[Path]:
         if any(m in arrays for m in H_METHODS):
             written += plot_h(config, cell, arrays, figures / f"h-{slug(cell.name)}", formats)
     written += plot_safe_rate(config, table, figures / "safe-rate", formats)
+    results.record_figures(out, written)  # a fresh run deletes them
     return written
