@@ -33,6 +33,10 @@ from .training import Trained, train, train_config
 OK, FAILED = "ok", "failed"
 #: the integer columns of the table (nullable where a cell failed)
 COUNTS = ("trajectories", "unsafe", "qp_infeasible", "qp_infeasible_steps")
+#: the measured columns of a row, in order (blank in a failed cell's rows)
+MEASURES = ("trajectories", "unsafe", "safe_rate", "safe_rate_tol", "goal_rate", "min_h", "median_min_h",
+            "qp_infeasible", "qp_infeasible_steps", "mean_steps", "train_seconds", "eval_seconds", "residual_rmse",
+            "margin")
 
 
 @dataclass
@@ -117,7 +121,8 @@ def failed_outcome(config: StudyConfig, cell: Cell, exc: BaseException) -> CellO
     where = f" (at {Path(frame[0].filename).name}:{frame[0].lineno} in {frame[0].name})" if frame else ""
     error = f"{type(exc).__name__}: {exc}{where}"
     rows = [{**_key_columns(config, cell, m), **{a: float(cell.params.get(a, config.system.params.get(a, float("nan")))) for a in config.axes},
-             "status": FAILED, "error": error} for m in config.evaluation.methods]
+             **dict.fromkeys(MEASURES, float("nan")), "status": FAILED, "error": error}
+            for m in config.evaluation.methods]
     return CellOutcome(cell, rows, {})
 
 
