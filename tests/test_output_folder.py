@@ -302,14 +302,15 @@ def test_sigkill_of_the_driver_kills_its_workers_and_resource_tracker(tmp_path):
         log.close()
 
 
-def test_sigterm_is_handled_like_sigint(tmp_path):
+@pytest.mark.parametrize("workers", ["1", "2"])
+def test_sigterm_is_handled_like_sigint(tmp_path, workers):
     raw = {**SMALL, "integration": {"dt": 0.01, "steps": 600}, "sweep": {"cells": [{"u": 0.6}, {"u": 0.7},
                                                                                    {"u": 0.8}]}}
     path = tmp_path / "s.toml"
     path.write_text(toml(raw))
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "hocbf.cli", "run", str(path), "--out", str(out), "--no-progress"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    proc = subprocess.Popen([sys.executable, "-m", "hocbf.cli", "run", str(path), "--out", str(out), "--no-progress",
+                             "--workers", workers], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         deadline = time.monotonic() + 120
         while not (out / "results.parquet").exists():
@@ -322,8 +323,13 @@ def test_sigterm_is_handled_like_sigint(tmp_path):
         proc.wait()
     assert proc.returncode == 130, text
     assert "SIGTERM: finishing the running cell" in text and "add --resume to continue" in text
-    kept = list(results_io.read_results(out)["cell"].unique())
-    assert kept in (["u=0.6"], ["u=0.6", "u=0.7"])
+    table = results_io.read_results(out)
+    kept = list(table["cell"].unique())
+    assert len(table) == 2 * len(kept) and (table["status"] == "ok").all()  # whole cells, none cut off
+    if workers == "1":  # the running cell finished and was kept; the third never started
+        assert kept in (["u=0.6"], ["u=0.6", "u=0.7"])
+    else:  # both workers' cells finish (a third may already be queued to one)
+        assert len(kept) >= 2
 
 
 def _die(config, cell, progress=False):
