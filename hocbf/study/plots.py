@@ -409,4 +409,5 @@ def plot_run(out: Path, formats: Sequence[str] = ("png", "pdf")) -> list[Path]:
         if any("h" in a for a in arrays.values()):
             written += plot_h(config, cell, arrays, figures / f"h-{name}", formats)
     written += plot_safe_rate(config, table, figures / "safe-rate", formats)
+    results.record_figures(out, written)  # a fresh run deletes them
     return written
