@@ -271,6 +271,8 @@ def _chain_step(psi: taylor.Series, alpha: ClassK, c: float) -> taylor.Series:
 
 
 def _numbers(values, name: str) -> list[float]:
+    if isinstance(values, (str, bytes)) or any(isinstance(v, (str, bytes, bool)) for v in values):
+        raise ConfigError(f"{name} must be a list of numbers, got {values!r}")  # "16" is not [1, 6]
     try:
         return [float(v) for v in values]
     except (TypeError, ValueError):

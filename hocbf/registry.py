@@ -91,7 +91,7 @@ def lookup(group: str, name: str) -> Any:
         near = difflib.get_close_matches(name, known, n=3)
         hint = f"; did you mean {' or '.join(map(repr, near))}?" if near else ""
         raise UnknownPluginError(
-            f"no {group} plugin named {name!r}{hint} registered {group}: {sorted(known) or 'none'}"
+            f"no {group} plugin named {name!r}{hint}; registered {group}: {sorted(known) or 'none'}"
         )
     return known[name].load()
 

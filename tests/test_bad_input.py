@@ -631,3 +631,13 @@ def test_function_controller_that_fails_is_named(unicycle, scene):
     cbf, filt, x, t = scene
     raises(ConfigError, lambda: as_controller(policy)(x, t), "controller policy(x, t) failed", "(2, 3)")
     raises(ConfigError, lambda: as_controller(lambda x, t: object())(x, t), "must return a tensor", "object")
+
+
+def test_ecbf_gain_as_a_string_is_refused(unicycle, circle):
+    """``K = "16"`` once read as ``[1, 6]``."""
+    from hocbf import HOCBF
+
+    for K in ("16", ["1", "6"], [True, 6.0]):
+        with pytest.raises(hocbf.ConfigError, match="list of numbers"):
+            HOCBF.exponential(circle, unicycle, K=K)
+    assert HOCBF.exponential(circle, unicycle, K=(1, 6)).c == pytest.approx([5.828427, 0.171573], rel=1e-5)

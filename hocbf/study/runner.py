@@ -36,7 +36,7 @@ COUNTS = ("trajectories", "unsafe", "qp_infeasible", "qp_infeasible_steps")
 #: the measured columns of a row, in order (blank in a failed cell's rows)
 MEASURES = ("trajectories", "unsafe", "safe_rate", "safe_rate_tol", "goal_rate", "min_h", "median_min_h",
             "qp_infeasible", "qp_infeasible_steps", "mean_steps", "train_seconds", "eval_seconds", "residual_rmse",
-            "margin")
+            "margin", "margin_n", "margin_coverage", "margin_coverage_achieved")
 
 
 @dataclass
@@ -101,6 +101,10 @@ def summarize(scene: Scene, method: str, traj: Trajectory, trained: Trained | No
         "eval_seconds": seconds,
         "residual_rmse": trained.rmse if trained is not None else float("nan"),
         "margin": float("nan") if trained is None else (trained.margin if method == "learned" else 0.0),
+        # the conformal margin's held-out count and coverage, asked for and achieved (issue: n too small for q)
+        **{key: getattr(trained, attr) if trained is not None and method == "learned" else float("nan")
+           for key, attr in (("margin_n", "margin_n"), ("margin_coverage", "coverage"),
+                             ("margin_coverage_achieved", "coverage_achieved"))},
         "status": OK, "error": "",
     })
     return row

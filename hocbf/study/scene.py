@@ -37,7 +37,7 @@ class Scene:
     goal: BoxGoal | None
     train_sampler: Sampler
     eval_sampler: Sampler
-    solver: QPBackend
+    solver: QPBackend | str  # a backend, or "auto" (the filter picks one for its rows)
 
     @cached_property
     def nominal_filter(self) -> SafetyFilter:
@@ -53,8 +53,9 @@ class Scene:
         return SafetyFilter(self.real, cbfs, self.controller, self.solver, **self._fast)
 
     @property
-    def _fast(self) -> dict[str, bool]:
-        return {"fast": True} if self.config.solver.fast else {}
+    def _fast(self) -> dict[str, Any]:
+        spec = self.config.solver
+        return {"fast": spec.fast, **({"policy": spec.policy} if isinstance(self.solver, str) else {})}
 
 
 def build_system(config: StudyConfig) -> System:
@@ -87,8 +88,8 @@ def build_scene(config: StudyConfig, cell: Cell) -> Scene:
     cbfs = [_hocbf(spec, bar, nominal, config, spec.where)
             for spec, bar in zip(config.barriers_of(cell), barriers)]
     controller = _guard(config, "controller", lambda: _controller(config, nominal))
-    solver = _guard(config, "solver", lambda: make_solver(config.solver.name, policy=config.solver.policy,
-                                                       **config.solver.params))
+    solver = "auto" if config.solver.name == "auto" else _guard(
+        config, "solver", lambda: make_solver(config.solver.name, policy=config.solver.policy, **config.solver.params))
     goal = _goal(config, nominal)
     train_sampler, eval_sampler = make_sampler(config.sampler, nominal.state_dim,
                                                None if config.goal is None else config.goal.center, src)

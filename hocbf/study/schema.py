@@ -232,16 +232,20 @@ class SolverSpec(Table):
     """``[solver]``: the QP backend by name, its infeasibility ``policy`` and other keyword ``params``; ``fast``:
     the filter step as generated code (`SafetyFilter(fast=True)`, equal to the autodiff one to rounding)."""
 
-    name: Str = Field("closed-form", description="a hocbf.solvers plugin")
-    policy: Literal["slack", "raise"] = Field("slack", description="what an infeasible QP does")
+    name: Str = Field("auto", description='a hocbf.solvers plugin, or "auto" (closed form for one row, else exact multi-row)')
+    policy: Literal["least-violation", "slack", "raise"] = Field(
+        "least-violation", description="what an infeasible QP does (least-violation: unit-free, docs/math.md)")
     params: dict[str, Any] = Field(default_factory=dict, description="keyword arguments of the backend")
-    fast: Bool = Field(False, description="the generated fast path (docs/performance.md)")
+    fast: Bool | Literal["auto"] = Field(
+        "auto", description='the generated fast path: "auto" where it validates, true, or false (docs/fastpath.md)')
 
     @model_validator(mode="after")
     def _params(self) -> SolverSpec:
         if "policy" in self.params:
             raise ValueError('@params: takes no "policy": set [solver] policy itself')
         finite_values(self.params, "params")
+        if self.name == "auto" and self.params:
+            raise ValueError('@params: name = "auto" picks the backend and takes no params: name one to pass them')
         return self
 
 

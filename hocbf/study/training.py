@@ -22,12 +22,16 @@ SPAWNING = ("spawn", "fork", "notebook")
 @dataclass
 class Trained:
     """The residuals of one training (one per barrier), its wall ``seconds``, held-out ``rmse`` and ``margin``
-    (both averaged over barriers)."""
+    (both averaged over barriers), and the margin's calibration: the fewest held-out scores ``margin_n``
+    over barriers, the ``coverage`` asked for and the least ``coverage_achieved`` (NaN without a margin)."""
 
     residuals: list[ResidualModel]
     seconds: float
     rmse: float
     margin: float
+    margin_n: float = float("nan")
+    coverage: float = float("nan")
+    coverage_achieved: float = float("nan")
 
 
 def train_config(scene: Scene, training: Training) -> Any:
@@ -127,7 +131,12 @@ def train(scene: Scene, training: Training) -> Trained:
     result = train_residuals(scene.real, scene.nominal_filter, scene.train_sampler, cfg, goal=scene.goal,
                              t0=scene.config.integration.t0)
     seconds = float(getattr(result, "seconds", time.perf_counter() - start))
-    return Trained(list(result.residuals), seconds, _mean_rmse(result.rmse), _mean(result.margins))
+    calibrations = [c for c in getattr(result, "coverage", []) if c]
+    nan = float("nan")
+    return Trained(list(result.residuals), seconds, _mean_rmse(result.rmse), _mean(result.margins),
+                   min((float(c["n"]) for c in calibrations), default=nan),
+                   max((float(c["nominal"]) for c in calibrations), default=nan),
+                   min((float(c["achieved"]) for c in calibrations), default=nan))
 
 
 def _mean(values: Any) -> float:
