@@ -194,3 +194,168 @@ def peer_errors(got: np.ndarray, x: torch.Tensor) -> dict[str, float]:
     return {"max_error_vs_autodiff": float(err[feasible].max(initial=0.0)),
             "max_error_vs_autodiff_infeasible": float(err[~feasible].max(initial=0.0)),
             "infeasible_states": int((~feasible).sum())}
+
+
+# several rows and inputs (issue 10): the problems a new user brings first -----------------------
+
+from hocbf import Barrier, Controller, System  # noqa: E402
+
+
+class DoubleIntegrator3D(System):
+    """``ṗ = v``, ``v̇ = u``: state ``(p (3), v (3))``, acceleration ``u: (3,)`` in ``[-1, 1]³``."""
+
+    state_dim, control_dim = 6, 3
+    control_bounds = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+
+    def f(self, x, t):
+        return torch.cat([x[:, 3:], torch.zeros_like(x[:, 3:])], dim=-1)
+
+    def g(self, x, t):
+        eye = torch.eye(3, dtype=x.dtype, device=x.device).expand(x.shape[0], 3, 3)
+        return torch.cat([torch.zeros_like(eye), eye], dim=1)
+
+
+class Face(Barrier):
+    """One face of the box ``|p_axis| <= half``: ``h = half − side·p_axis`` (``side = ±1``)."""
+
+    def __init__(self, axis: int, side: float, half: float = 1.0) -> None:
+        self.axis, self.side, self.half = axis, float(side), float(half)
+
+    @property
+    def name(self) -> str:
+        return f"face[{'+' if self.side > 0 else '-'}{'xyz'[self.axis] if self.axis < 3 else self.axis}]"
+
+    def h(self, x, t):
+        return self.half - self.side * x[:, self.axis]
+
+
+class MovingSphere(Barrier):
+    """Outside a sphere of radius ``r`` moving at ``velocity`` from ``center``: ``h = ‖p − c(t)‖² − r²``."""
+
+    def __init__(self, center=(0.0, 0.0, 0.5), velocity=(0.1, 0.0, 0.0), radius: float = 0.3) -> None:
+        self.center = torch.tensor(center, dtype=torch.float64)
+        self.velocity = torch.tensor(velocity, dtype=torch.float64)
+        self.radius = float(radius)
+
+    def h(self, x, t):
+        d = x[:, :3] - self.center.to(x) - t[:, None] * self.velocity.to(x)
+        return (d * d).sum(-1) - self.radius**2
+
+
+class PD3(Controller):
+    """``u = kp (goal − p) − kd v`` towards a goal outside the box, so the faces bind."""
+
+    def __init__(self, goal=(1.5, -1.4, 0.8), kp: float = 1.0, kd: float = 1.5, dim: int = 3) -> None:
+        self.goal, self.kp, self.kd, self.dim = torch.tensor(goal, dtype=torch.float64), kp, kd, dim
+
+    def __call__(self, x, t):
+        return self.kp * (self.goal.to(x) - x[:, :self.dim]) - self.kd * x[:, self.dim:]
+
+
+def box3d_filter(solver: str = "auto", obstacle: bool = False, **kwargs) -> SafetyFilter:
+    """A 3-D double integrator kept in ``|p| <= 1`` by 6 barriers of relative degree 2 (+ a moving sphere: 7)."""
+    system = DoubleIntegrator3D()
+    bars = [Face(i, s) for i in range(3) for s in (1.0, -1.0)] + ([MovingSphere()] if obstacle else [])
+    cbfs = [HOCBF.exponential(bar, system, K=[1.0, 2.0]) for bar in bars]
+    return SafetyFilter(system, cbfs, PD3(), solver=solver, **kwargs)
+
+
+class SingleIntegrator3(System):
+    """Three joints ``q̇ = u``, ``|u| <= 1``."""
+
+    state_dim, control_dim = 3, 3
+    control_bounds = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
+
+    def f(self, x, t):
+        return torch.zeros_like(x)
+
+    def g(self, x, t):
+        return torch.eye(3, dtype=x.dtype, device=x.device).expand(x.shape[0], 3, 3)
+
+
+class JointP(Controller):
+    """``u = kp (goal − q)``."""
+
+    def __init__(self, goal=(2.0, -2.0, 0.5), kp: float = 2.0) -> None:
+        self.goal, self.kp = torch.tensor(goal, dtype=torch.float64), kp
+
+    def __call__(self, x, t):
+        return self.kp * (self.goal.to(x) - x)
+
+
+def joints_filter(solver: str = "auto", **kwargs) -> SafetyFilter:
+    """Joint limits ``|q_i| <= 1`` of a 3-joint single integrator: 6 rows of relative degree 1."""
+    system = SingleIntegrator3()
+    cbfs = [HOCBF.exponential(Face(i, s), system, K=[2.0]) for i in range(3) for s in (1.0, -1.0)]
+    return SafetyFilter(system, cbfs, JointP(), solver=solver, **kwargs)
+
+
+# adaptive cruise control in SI units (Ames et al. 2014): x = (D, v, v0), u the wheel force in N
+MASS, GRAVITY, T_H = 1650.0, 9.81, 1.8
+F0, F1, F2 = 0.1, 5.0, 0.25  # rolling resistance F_r = f0 + f1 v + f2 v² (N)
+
+
+class Cruise(System):
+    """``Ḋ = v0 − v``, ``v̇ = (u − F_r(v))/M``, ``v̇0 = 0``; ``|u| <= 0.3 M g`` (N)."""
+
+    state_dim, control_dim = 3, 1
+    control_bounds = ((-0.3 * MASS * GRAVITY,), (0.3 * MASS * GRAVITY,))
+
+    def f(self, x, t):
+        v = x[:, 1]
+        return torch.stack([x[:, 2] - v, -(F0 + F1 * v + F2 * v * v) / MASS, torch.zeros_like(v)], dim=-1)
+
+    def g(self, x, t):
+        g = torch.zeros(x.shape[0], 3, 1, dtype=x.dtype, device=x.device)
+        g[:, 1, 0] = 1.0 / MASS
+        return g
+
+
+class Headway(Barrier):
+    """``h = D − T_H v``: keep a time headway of ``T_H`` seconds."""
+
+    def h(self, x, t):
+        return x[:, 0] - T_H * x[:, 1]
+
+
+class CruiseAt(Controller):
+    """Cruise at 22 m/s: ``u = F_r(v) − M (v − 22)/2`` clipped to ±1e4 N."""
+
+    def __call__(self, x, t):
+        v = x[:, 1:2]
+        return (F0 + F1 * v + F2 * v * v - MASS * 0.5 * (v - 22.0)).clamp(-1e4, 1e4)
+
+
+def cruise_filter(solver: str = "auto", **kwargs) -> SafetyFilter:
+    """The one-row adaptive cruise control in newtons, ``ḣ + h >= 0``."""
+    system = Cruise()
+    return SafetyFilter(system, [HOCBF.exponential(Headway(), system, K=[1.0])], CruiseAt(), solver=solver, **kwargs)
+
+
+def box_states(B: int, n: int, seed: int = 0, spread: float = 1.2) -> tuple[torch.Tensor, torch.Tensor]:
+    """``B`` states ``(p, v)`` with ``p`` in ``[-0.95, 0.95]^d`` and ``v`` in ``[-spread, spread]^d``: ``(B, n)``, ``(B,)``."""
+    g = torch.Generator().manual_seed(seed)
+    d = n // 2
+    x = torch.cat([0.95 * (2 * torch.rand(B, d, generator=g, dtype=torch.float64) - 1),
+                   spread * (2 * torch.rand(B, n - d, generator=g, dtype=torch.float64) - 1)], dim=1)
+    return x, torch.rand(B, generator=g, dtype=torch.float64)
+
+
+def joint_states(B: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """``B`` joint states in ``[-1, 1]³``: ``(B, 3)``, ``(B,)``."""
+    g = torch.Generator().manual_seed(seed)
+    return 2 * torch.rand(B, 3, generator=g, dtype=torch.float64) - 1, torch.zeros(B, dtype=torch.float64)
+
+
+def cruise_states(B: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """``B`` states ``(D, v, v0)``: ``D`` in [5, 100] m, ``v`` in [10, 35] m/s, ``v0`` in [10, 25] m/s."""
+    g = torch.Generator().manual_seed(seed)
+    r = torch.rand(B, 3, generator=g, dtype=torch.float64)
+    lo, hi = torch.tensor([5.0, 10.0, 10.0], dtype=torch.float64), torch.tensor([100.0, 35.0, 25.0], dtype=torch.float64)
+    return lo + (hi - lo) * r, torch.zeros(B, dtype=torch.float64)
+
+
+MULTI = {"box3d": (lambda **kw: box3d_filter(**kw), lambda B, s=0: box_states(B, 6, s)),
+         "box3d-obstacle": (lambda **kw: box3d_filter(obstacle=True, **kw), lambda B, s=0: box_states(B, 6, s)),
+         "joints": (joints_filter, joint_states),
+         "cruise": (cruise_filter, cruise_states)}

@@ -121,15 +121,18 @@ def test_several_barriers_infeasible_slack(unicycle):
     torch.testing.assert_close(got.slack, want.slack, atol=1e-5, rtol=1e-5)
 
 
-def test_mimo_several_barriers_uses_the_backend():
+@pytest.mark.skipif(compiler() is None, reason="no C compiler")
+def test_mimo_several_barriers_fuse_the_dense_qp_in_c_only():
     sys = hocbf.make_system("double-integrator")
     cbfs = [HOCBF.exponential(hocbf.make_barrier("circle", center=c, radius=0.5), sys, K=[2, 3])
             for c in ((0.5, -0.5), (-1.0, 1.0))]
     filt = SafetyFilter(sys, cbfs, hocbf.make_controller("go-to-goal", system=sys), solver="daqp", fast=False)
-    fast = check(filt, backend=BACKENDS[0], tol=1e-10)
-    assert fast._compiled.spec.qp is None
-    with pytest.raises(ConfigError, match="closed form"):
-        compile_filter(filt, qp="fused")
+    fast = check(filt, backend="c", tol=1e-10)
+    assert fast._compiled.spec.qp == "dense"
+    assert compile_filter(filt, qp="solver")._compiled.spec.qp is None
+    assert compile_filter(filt, backend="python")._kernels[False].spec.qp is None
+    with pytest.raises(ConfigError, match="fused in C only"):
+        compile_filter(filt, qp="fused", backend="python")
 
 
 def test_closed_form_with_several_barriers_refuses_as_the_autodiff_filter(unicycle):

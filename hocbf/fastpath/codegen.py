@@ -1,7 +1,8 @@
 """Generated kernels of one filter step: the traced programs as a C loop over states, or Python.
 
 A filter step of one state is the traced program (controller, every barrier's jet and chain,
-the remainders added) followed by the closed-form QP of `.qp`; a rollout step also runs the
+the remainders added) followed by the closed-form QP of `.qp` or, for several rows and inputs in C,
+the exact dense QP of `.dense_qp` (``hocbf_dense_qp``); a rollout step also runs the
 traced RK4 step of the real system on the filtered ``u``. Per state the C kernel writes one row
 ``[u_nom (m), A (q·m), b (q), h (q) | u (m), status, slack (p) | x_next (n)]``.
 """
@@ -12,7 +13,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-from . import qp
+from . import dense_qp, qp
 from .cbuild import build
 from .scalar import C_PRELUDE, PY_NAMESPACE, Scalar, emit_body
 from .trace import Traced
@@ -50,7 +51,7 @@ class StepSpec:
     inputs: dict[str, int]
     lb: Sequence[float] | None
     ub: Sequence[float] | None
-    qp: str | None  # "row" (q == 1), "scalar" (m == 1) or None
+    qp: str | None  # "row" (q == 1), "scalar" (m == 1), "dense" (C only: q <= 16, m <= 8) or None
     rho: float
 
     @property
@@ -84,7 +85,8 @@ def _c_float(v: float) -> str:
 
 def c_source(spec: StepSpec, step: Traced, rk4: Traced | None = None) -> str:
     """The C source of ``int64_t hocbf_step(B, inputs..., out)``: it returns the first state whose
-    constraint is not finite, else ``-1 −`` the number of infeasible QPs."""
+    constraint is not finite (or whose dense QP hit its iteration limit), else ``-1 −`` the number
+    of infeasible QPs."""
     lay = spec.layout(rk4 is not None)
     names = list(spec.inputs)
 
@@ -106,6 +108,12 @@ def c_source(spec: StepSpec, step: Traced, rk4: Traced | None = None) -> str:
     elif spec.qp == "scalar":
         body.append(f"hocbf_qp_scalar({q}, o[{u0}], o + {a0}, o + {b0}, LB[0], UB[0], {spec.rho!r}, "
                     f"o + {lay.offset('u')}, o + {lay.offset('slack')}, o + {lay.offset('status')});")
+    elif spec.qp == "dense":
+        # rho > 0: the slack policy, else least-violation (``raise`` is checked on the statuses after)
+        policy = dense_qp.SLACK if spec.rho > 0 else dense_qp.LEAST_VIOLATION
+        body.append(f"{{ int s = hocbf_dense_qp({m}, {q}, o + {u0}, o + {a0}, o + {b0}, LB, UB, {policy}, "
+                    f"{spec.rho!r}, o + {lay.offset('u')}, o + {lay.offset('slack')}); "
+                    f"o[{lay.offset('status')}] = s; if (s == {dense_qp.FAILED} && bad < 0) bad = i; }}")
     if spec.qp is not None:
         body.append(f"infeasible += o[{lay.offset('status')}] != 0.0;")
     if rk4 is not None:
@@ -119,7 +127,7 @@ def c_source(spec: StepSpec, step: Traced, rk4: Traced | None = None) -> str:
     lb, ub = _box(spec)
     params = ", ".join(f"const double* restrict {name}" for name in names)
     return "\n".join([
-        C_PRELUDE, qp.C_SOURCE,
+        C_PRELUDE, qp.C_SOURCE, *([dense_qp.DENSE_QP_C] if spec.qp == "dense" else []),
         f"int64_t hocbf_step(int64_t B, {params}, double* restrict out) {{",
         f"    static const double LB[{m}] = {{{', '.join(map(_c_float, lb))}}};",
         f"    static const double UB[{m}] = {{{', '.join(map(_c_float, ub))}}};",
@@ -151,6 +159,8 @@ PyKernel = Callable[..., tuple[float, ...]]
 
 def py_kernel(spec: StepSpec, step: Traced) -> Callable[..., tuple[list[float], ...]]:
     """One state in Python floats: ``(*inputs) → (u_nom, A, b, h[, u, status, slack])`` (flat lists)."""
+    if spec.qp == "dense":
+        raise ValueError("the dense QP is fused in C only; the Python kernel hands it to the backend (qp=None)")
     args = [f"{name}{j}" for name, w in spec.inputs.items() for j in range(max(w, 1))]
     outs = [o for key in ("u_nom", "A", "b", "h") for o in step.outputs[key]]
     lines, exprs = emit_body(step.program, outs, "py", lambda name, j: f"{name}{j}", "v")

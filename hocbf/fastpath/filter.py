@@ -300,9 +300,9 @@ class FastFilter:
         rows = f"rows: generated {'C' if kernel.c is not None else 'Python (one state at a time)'}"
         nominal = "nominal input k given or run in torch" if kernel.torch_controller else "controller traced"
         if kernel.spec.qp is not None:
-            qp = f"QP: fused in generated code ({fused_qp(src, self.qp_mode)[1]})"
+            qp = f"QP: fused in generated code ({fused_qp(src, self.qp_mode, self.backend)[1]})"
         else:
-            qp = f"QP: backend {src.solver.name!r} in torch ({fused_qp(src, self.qp_mode)[1]}; {src.solver_reason})"
+            qp = f"QP: backend {src.solver.name!r} in torch ({fused_qp(src, self.qp_mode, self.backend)[1]}; {src.solver_reason})"
         return f"{rows}, {nominal}, validated against autodiff to 1e-9; {qp}"
 
     # rollouts ----------------------------------------------------------------------------------

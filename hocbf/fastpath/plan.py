@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
 from ..errors import ConfigError, ShapeError
+from . import dense_qp
 from . import qp as fused
 from .codegen import CFunction, StepSpec, c_kernel, py_kernel
 from .scalar import TraceError
@@ -45,8 +46,13 @@ class Kernel:
         self.torch_controller = "k" in self.spec.inputs
 
 
-def fused_qp(source: SafetyFilter, qp_mode: QPMode) -> tuple[str | None, str]:
-    """The QP the generated code solves (``"row"``, ``"scalar"`` or ``None``: the backend) and why."""
+def dense_fusable(m: int, q: int) -> bool:
+    """Whether the exact dense QP (`dense_qp`, C only) takes ``m`` controls and ``q`` rows."""
+    return m <= dense_qp.MAXM and q <= dense_qp.MAXQ
+
+
+def fused_qp(source: SafetyFilter, qp_mode: QPMode, backend: Backend = "c") -> tuple[str | None, str]:
+    """The QP the generated code solves (``"row"``, ``"scalar"``, ``"dense"`` or ``None``: the backend) and why."""
     m, q, solver = source.system.control_dim, len(source.cbfs), source.solver
     if solver.max_constraints is not None and q > solver.max_constraints and qp_mode != "fused":
         return None, f"backend {solver.name!r} refuses {q} rows (its error is raised at call time)"
@@ -55,13 +61,20 @@ def fused_qp(source: SafetyFilter, qp_mode: QPMode) -> tuple[str | None, str]:
     if fused.fusable(m, q):
         # the interval is cheaper than the breakpoint search
         return ("scalar" if m == 1 else "row"), f"the exact closed form for {'one control' if m == 1 else 'one row'}"
+    if dense_fusable(m, q) and backend == "c":
+        return "dense", f"the exact dense QP (Goldfarb-Idnani) for {q} rows and {m} controls, in C"
+    if dense_fusable(m, q):
+        why = f"the dense QP for {q} rows is fused in C only, the Python kernel hands it to backend {solver.name!r}"
+    else:
+        why = (f"q={q} rows and m={m} controls exceed the fused dense QP's q <= {dense_qp.MAXQ}, "
+               f"m <= {dense_qp.MAXM}: backend {solver.name!r} in torch")
     if qp_mode == "fused":
-        raise ConfigError(f"FastFilter qp='fused' has no closed form for m={m} controls and q={q} "
-                          "constraints; use qp='auto' (the filter's backend solves the QP)")
-    return None, f"no fused QP for q={q} rows and m={m} controls yet: backend {solver.name!r} in torch"
+        raise ConfigError(f"FastFilter qp='fused' cannot fuse this QP ({why}); use qp='auto' "
+                          "(the filter's backend solves the QP)")
+    return None, why
 
 
-def make_spec(source: SafetyFilter, qp_mode: QPMode) -> StepSpec:
+def make_spec(source: SafetyFilter, qp_mode: QPMode, backend: Backend = "c") -> StepSpec:
     """The kernel's sizes, inputs (``x, t`` and the residuals' ``r``), box and fused QP."""
     n, m, q = source.system.state_dim, source.system.control_dim, len(source.cbfs)
     inputs = {"x": n, "t": 0}
@@ -70,7 +83,7 @@ def make_spec(source: SafetyFilter, qp_mode: QPMode) -> StepSpec:
         inputs["r"] = nr
     box = source.system.control_bounds
     return StepSpec(n, m, q, inputs, box[0] if box else None, box[1] if box else None,
-                    fused_qp(source, qp_mode)[0], fused_rho(source.solver))
+                    fused_qp(source, qp_mode, backend)[0], fused_rho(source.solver))
 
 
 def build_kernel(source: SafetyFilter, stamp: tuple, qp_mode: QPMode, backend: Backend, given: bool) -> Kernel:
@@ -79,7 +92,7 @@ def build_kernel(source: SafetyFilter, stamp: tuple, qp_mode: QPMode, backend: B
     A controller that cannot be traced (random exploration noise, a network) runs in torch and
     its ``u`` enters as the input ``k`` too; the rest is still traced.
     """
-    spec = make_spec(source, qp_mode)
+    spec = make_spec(source, qp_mode, backend)
     outputs = ["u_nom", "A", "b", "h"]
     m = spec.m
     step = None
