@@ -11,16 +11,27 @@ ACTIVE_SET_CANDIDATES = 1 << 16
 def auto_solver_name(q: int, m: int, box: bool) -> tuple[str, str]:
     """The backend ``solver="auto"`` picks for ``q`` rows and ``m`` controls, and why.
 
-    One row: the exact closed form. More: the exact batched `active-set` backend (the fast
-    path fuses the closed form in C wherever one exists, see ``hocbf/fastpath/qp.py: fusable``);
-    too many active sets to enumerate: `daqp`.
+    One row: the exact closed form. More: the exact batched `active-set` backend where autodiff
+    runs (GPU batches, ``fast=False``); the fast path fuses in C the closed form wherever one
+    exists and otherwise the exact dense QP for ``q <= 16`` rows and ``m <= 8`` controls (see
+    ``hocbf/fastpath/plan.py: fused_qp``); too many active sets to enumerate: `daqp`.
     """
     if q <= 1:
         return "closed-form", "one constraint row: the exact closed form"
     count = 3**m * 2**q if box else 2**q
     if count <= ACTIVE_SET_CANDIDATES:
-        return "active-set", f"{q} constraint rows: the exact batched active-set backend"
+        return "active-set", (f"{q} constraint rows: the exact batched active-set backend (the generated C "
+                              "kernel fuses the exact dense QP instead where q <= 16, m <= 8)")
     return "daqp", f"{q} rows and {m} controls: {count} active sets are too many to enumerate, so daqp"
+
+
+#: how `choose_solver` starts the reason of a backend that ``solver="auto"`` picked
+AUTO_REASON = "solver='auto': "
+
+
+def chosen_by_auto(reason: str) -> bool:
+    """Whether the filter's backend was picked by ``solver="auto"`` (so the fast path may fuse an exact QP)."""
+    return reason.startswith(AUTO_REASON)
 
 
 def choose_solver(solver: str | QPBackend, policy: str | None, q: int, m: int, box: bool) -> tuple[QPBackend, str]:
@@ -35,7 +46,7 @@ def choose_solver(solver: str | QPBackend, policy: str | None, q: int, m: int, b
     if isinstance(solver, str):
         if solver == "auto":
             name, why = auto_solver_name(q, m, box)
-            return make_solver(name, **kwargs), f"solver='auto': {why}"
+            return make_solver(name, **kwargs), f"{AUTO_REASON}{why}"
         return make_solver(solver, **kwargs), f"solver={solver!r} as asked"
     if policy is not None and getattr(solver, "policy", policy) != policy:
         raise ConfigError(

@@ -20,6 +20,7 @@ from torch import Tensor
 
 from ..errors import ConfigError
 from ..safety_filter import FilterResult
+from ..solver_choice import chosen_by_auto
 from ..system import System
 from .cbuild import BuildError, compiler
 from .fallback import FastPathWarning
@@ -300,7 +301,8 @@ class FastFilter:
         rows = f"rows: generated {'C' if kernel.c is not None else 'Python (one state at a time)'}"
         nominal = "nominal input k given or run in torch" if kernel.torch_controller else "controller traced"
         if kernel.spec.qp is not None:
-            qp = f"QP: fused in generated code ({fused_qp(src, self.qp_mode, self.backend)[1]})"
+            qp = (f"QP: fused in generated code ({fused_qp(src, self.qp_mode, self.backend)[1]}; backend "
+                  f"{src.solver.name!r} where autodiff runs: {src.solver_reason})")
         else:
             qp = f"QP: backend {src.solver.name!r} in torch ({fused_qp(src, self.qp_mode, self.backend)[1]}; {src.solver_reason})"
         return f"{rows}, {nominal}, validated against autodiff to 1e-9; {qp}"
@@ -326,8 +328,10 @@ def accelerate(source: SafetyFilter, strict: bool) -> FastFilter:
     """The ``"fast"`` accelerator of `hocbf.compiled`: ``source``'s fast path, traced on its first call.
 
     ``fast="auto"`` (``strict`` false) fuses the QP only where the filter's backend is exact
-    (`plan.EXACT_SOLVERS`), so the generated code equals autodiff to 1e-9; ``fast=True`` fuses
-    the closed form wherever one exists, as before.
+    (`plan.EXACT_SOLVERS`), so the generated code equals autodiff to 1e-9, or where
+    ``solver="auto"`` picked the backend (daqp for too many active sets to enumerate: the fused
+    QP is then the exact one); ``fast=True`` fuses wherever a fused QP exists, as before.
     """
     exact = getattr(source.solver, "name", "") in EXACT_SOLVERS
-    return FastFilter(source, qp="auto" if strict or exact else "solver", lazy=True)
+    auto = chosen_by_auto(getattr(source, "solver_reason", ""))
+    return FastFilter(source, qp="auto" if strict or exact or auto else "solver", lazy=True)
