@@ -355,7 +355,116 @@ def cruise_states(B: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     return lo + (hi - lo) * r, torch.zeros(B, dtype=torch.float64)
 
 
+def quadprog_u(res, lb: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """quadprog's ``u: (B, m)`` on a `FilterResult`'s own rows and box, and which states it solved (feasible)."""
+    import quadprog
+
+    k, A, b = res.u_nominal.numpy(), res.a.numpy(), res.b.numpy()
+    B, q, m = A.shape
+    u, ok = np.zeros((B, m)), np.zeros(B, dtype=bool)
+    for i in range(B):
+        C = np.vstack([A[i], np.eye(m), -np.eye(m)]).T
+        try:
+            u[i] = quadprog.solve_qp(np.eye(m), k[i], C, np.concatenate([b[i], lb, -ub]), 0)[0]
+            ok[i] = True
+        except ValueError:
+            pass
+    return u, ok
+
+
+def relative_error_vs_quadprog(filt: SafetyFilter, x: torch.Tensor, t: torch.Tensor) -> float:
+    """The worst ``|u − u_quadprog| / (1 + |u_quadprog|)`` of ``filt`` over the states it solves as feasible."""
+    res = filt.filter(x, t)
+    lb, ub = (np.asarray(v, dtype=np.float64) for v in filt.system.control_bounds)
+    ref, ok = quadprog_u(res, lb, ub)
+    feasible = (res.status.numpy() == 0) & ok
+    return float((np.abs(res.u.numpy() - ref) / (1 + np.abs(ref)))[feasible].max(initial=0.0))
+
+
 MULTI = {"box3d": (lambda **kw: box3d_filter(**kw), lambda B, s=0: box_states(B, 6, s)),
          "box3d-obstacle": (lambda **kw: box3d_filter(obstacle=True, **kw), lambda B, s=0: box_states(B, 6, s)),
          "joints": (joints_filter, joint_states),
          "cruise": (cruise_filter, cruise_states)}
+
+
+def cbfpy_multi(name: str):
+    """cbfpy's filter of ``MULTI[name]`` (demos' settings), jitted: ``(z) → u`` and its vmap; or why there is none.
+
+    Not run here (cbfpy is not installed on the development machine): written from cbfpy 0.1's
+    `CBFConfig` (``h_1`` rows of relative degree 1, ``h_2`` of degree 2, ``alpha``/``alpha_2``).
+    """
+    if name == "box3d-obstacle":
+        return None, "a time-varying barrier: cbfpy's h(z) takes no time"
+    os.environ.setdefault("JAX_ENABLE_X64", "1")
+    import jax
+    import jax.numpy as jnp
+    from cbfpy import CBF, CBFConfig
+
+    if name == "box3d":
+        class Config(CBFConfig):
+            def __init__(self):
+                super().__init__(n=6, m=3, u_min=[-1.0] * 3, u_max=[1.0] * 3)
+
+            def f(self, z):
+                return jnp.concatenate([z[3:], jnp.zeros(3)])
+
+            def g(self, z):
+                return jnp.vstack([jnp.zeros((3, 3)), jnp.eye(3)])
+
+            def h_2(self, z):
+                return jnp.concatenate([1.0 - z[:3], 1.0 + z[:3]])
+
+            def alpha(self, h):  # s² + 2s + 1: c_1 = c_2 = 1
+                return h
+
+            def alpha_2(self, h):
+                return h
+
+        goal = jnp.array([1.5, -1.4, 0.8])
+        nominal = lambda z: (goal - z[:3]) - 1.5 * z[3:]  # noqa: E731
+    elif name == "joints":
+        class Config(CBFConfig):
+            def __init__(self):
+                super().__init__(n=3, m=3, u_min=[-1.0] * 3, u_max=[1.0] * 3)
+
+            def f(self, z):
+                return jnp.zeros(3)
+
+            def g(self, z):
+                return jnp.eye(3)
+
+            def h_1(self, z):
+                return jnp.concatenate([1.0 - z, 1.0 + z])
+
+            def alpha(self, h):
+                return 2.0 * h
+
+        goal = jnp.array([2.0, -2.0, 0.5])
+        nominal = lambda z: 2.0 * (goal - z)  # noqa: E731
+    else:  # cruise
+        class Config(CBFConfig):
+            def __init__(self):
+                super().__init__(n=3, m=1, u_min=[-0.3 * MASS * GRAVITY], u_max=[0.3 * MASS * GRAVITY])
+
+            def f(self, z):
+                return jnp.array([z[2] - z[1], -(F0 + F1 * z[1] + F2 * z[1] ** 2) / MASS, 0.0])
+
+            def g(self, z):
+                return jnp.array([[0.0], [1.0 / MASS], [0.0]])
+
+            def h_1(self, z):
+                return jnp.array([z[0] - T_H * z[1]])
+
+            def alpha(self, h):
+                return h
+
+        def nominal(z):
+            v = z[1]
+            return jnp.clip(jnp.array([F0 + F1 * v + F2 * v * v - MASS * 0.5 * (v - 22.0)]), -1e4, 1e4)
+
+    cbf = CBF.from_config(Config())
+
+    def step(z):
+        return cbf.safety_filter(z, nominal(z))
+
+    return (jax.jit(step), jax.jit(jax.vmap(step))), None

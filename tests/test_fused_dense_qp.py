@@ -20,28 +20,13 @@ from hocbf.fastpath import compiler
 from hocbf.qp import OPTIMAL, RELAXED
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from problems import MULTI, PD3, DoubleIntegrator3D, Face, box3d_filter, box_states  # noqa: E402
+from problems import MULTI, PD3, DoubleIntegrator3D, Face, box3d_filter, box_states, quadprog_u  # noqa: E402
 
 quadprog = pytest.importorskip("quadprog")
 pytestmark = pytest.mark.skipif(compiler() is None, reason="no C compiler: the dense QP is fused in C only")
 ROWS = {"box3d": 6, "box3d-obstacle": 7, "joints": 6}
 #: how far to push the sample states outside the safe set so that some QPs are infeasible
 OUTSIDE = {"box3d": 1.4, "box3d-obstacle": 1.4, "joints": 2.0}
-
-
-def quadprog_u(res, lb: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """quadprog's ``u: (B, m)`` on the filter's own rows, and which states it solved (feasible)."""
-    k, A, b = res.u_nominal.numpy(), res.a.numpy(), res.b.numpy()
-    B, q, m = A.shape
-    u, ok = np.zeros((B, m)), np.zeros(B, dtype=bool)
-    for i in range(B):
-        C = np.vstack([A[i], np.eye(m), -np.eye(m)]).T
-        try:
-            u[i] = quadprog.solve_qp(np.eye(m), k[i], C, np.concatenate([b[i], lb, -ub]), 0)[0]
-            ok[i] = True
-        except ValueError:
-            pass
-    return u, ok
 
 
 def fused(filt: SafetyFilter, x: torch.Tensor, t: torch.Tensor):

@@ -17,8 +17,9 @@ each row ``viol: (q,) = max(0, b − A u)`` (in the units of ``b``; 0 where OPTI
   (stage 1: ``min ½‖s‖²`` over ``(u, s)`` with ``A_n u + s >= b_n``, ``s >= 0``, the box, where
   ``A_n, b_n`` are the rows divided by ``‖a_i‖``, so units cancel), then the ``u`` nearest ``k`` at
   that violation (stage 2). Stage 1 is solved as the strictly convex ``min ½‖s‖² + ½ε‖u − k‖²``,
-  ``ε = HOCBF_QP_LV_EPS = 1e-8`` (dimensionless), refined by ``HOCBF_QP_REFINE = 2`` proximal steps
-  (as `hocbf.qp.QPBackend.least_violation`, so the violations are the least ones to rounding), then
+  ``ε = HOCBF_QP_LV_EPS = 1e-8`` (dimensionless), refined by ``HOCBF_QP_REFINE = 1`` proximal step
+  (as `hocbf.qp.QPBackend.least_violation`, which takes 2; one already leaves an O(ε²) error, so the
+  violations are the least ones to rounding), then
   stage 2 exactly with the violations it found.
   ``HOCBF_QP_SLACK (1)``: ``min ½‖u − k‖² + ½ρ‖s‖²`` with ``A_n u + s >= b_n``, ``s >= 0``, the box:
   ``s`` is in the units of ``u`` (a row-normalized distance), so ``ρ = rho`` is dimensionless (on the raw
@@ -59,7 +60,7 @@ DENSE_QP_C = r"""
 #define HOCBF_QP_SLACK 1
 #define HOCBF_QP_RAISE 2
 #define HOCBF_QP_LV_EPS 1e-8
-#define HOCBF_QP_REFINE 2
+#define HOCBF_QP_REFINE 1
 /* a violation below tol * scale counts as none; a row whose normal leaves less than sin = 1e-9 of
    itself outside the span of the active rows counts as dependent on them */
 #define HOCBF_QP_TOL 1e-12
