@@ -89,9 +89,11 @@ def lookup(group: str, name: str) -> Any:
     known = plugins(group)
     if name not in known:
         near = difflib.get_close_matches(name, known, n=3)
-        hint = f"; did you mean {' or '.join(map(repr, near))}?" if near else ""
+        hint = f" (did you mean {' or '.join(map(repr, near))}?)" if near else ""
         raise UnknownPluginError(
-            f"no {group} plugin named {name!r}{hint}; registered {group}: {sorted(known) or 'none'}"
+            f"no {group} plugin named {name!r}{hint}; registered {group}: {sorted(known) or 'none'} (a plugin is "
+            f"an entry point of an installed package, or hocbf.register({group!r}, name, obj) "
+            "in this process)"
         )
     return known[name].load()
 
