@@ -54,3 +54,15 @@ class ZeroResidual(ResidualModel):
         B = x.shape[0]
         return Remainder(torch.zeros(B, self.relative_degree, dtype=x.dtype, device=x.device),
                          torch.zeros(B, self.control_dim, dtype=x.dtype, device=x.device))
+
+
+class WithoutMargin(ResidualModel):
+    """A residual's remainder with ``margin = None``: the same weights, not a copy."""
+
+    def __init__(self, model: ResidualModel) -> None:
+        super().__init__(model.relative_degree, model.control_dim, model.orders)
+        self.model = model
+
+    def forward(self, x: Tensor, t: Tensor) -> Remainder:
+        rem = self.model(x, t)
+        return Remainder(rem.delta, rem.sigma, None)

@@ -8,7 +8,7 @@ import torch
 from torch import Tensor, nn
 
 from hocbf.errors import ConfigError
-from hocbf.residual import Orders, Remainder, ResidualModel
+from hocbf.residual import Orders, Remainder, ResidualModel, WithoutMargin
 
 from .features import Features, StateFeatures, default_features
 
@@ -148,15 +148,4 @@ class MLPResidual(ResidualModel):
         return (f"r={self.relative_degree}, m={self.control_dim}, orders={self.orders!r}, "
                 f"margin={float(self.margin):.3g}{'' if self.use_margin else ' (off)'}")
 
-
-class WithoutMargin(ResidualModel):
-    """A residual's remainder with ``margin = None``: the same weights, not a copy."""
-
-    def __init__(self, model: ResidualModel) -> None:
-        super().__init__(model.relative_degree, model.control_dim, model.orders)
-        self.model = model
-
-    def forward(self, x: Tensor, t: Tensor) -> Remainder:
-        rem = self.model(x, t)
-        return Remainder(rem.delta, rem.sigma, None)
 

@@ -8,7 +8,7 @@ import torch
 from torch import Tensor
 
 from ..controller import Controller
-from ..residual import Remainder, ResidualModel
+from ..residual import ResidualModel, WithoutMargin
 from ..system import System
 from .scene import Scene
 from .schema import METHOD_NAMES
@@ -47,22 +47,10 @@ class ClippedController(Controller):
         return f"clip({self.controller.name})"
 
 
-class _DropMargin(ResidualModel):
-    """A residual's remainder with ``margin = None`` (same weights), for models without ``without_margin``."""
-
-    def __init__(self, model: ResidualModel) -> None:
-        super().__init__(model.relative_degree, model.control_dim, model.orders)
-        self.model = model
-
-    def forward(self, x: Tensor, t: Tensor) -> Remainder:
-        rem = self.model(x, t)
-        return Remainder(rem.delta, rem.sigma, None)
-
-
 def without_margin(model: ResidualModel) -> ResidualModel:
     """``model`` with its calibrated margin off (the network is shared, not copied)."""
     drop = getattr(model, "without_margin", None)
-    return drop() if callable(drop) else _DropMargin(model)
+    return drop() if callable(drop) else WithoutMargin(model)
 
 
 @dataclass(frozen=True)
