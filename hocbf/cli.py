@@ -1,4 +1,5 @@
-"""The ``hocbf`` command: ``run`` a study, list ``plugins``, ``plot`` a run's figures, ``fit`` a robot log."""
+"""The ``hocbf`` command: ``run`` a study, list ``plugins``, ``plot`` a run's figures, ``fit`` a robot log,
+``train-policy`` an RL nominal controller."""
 from __future__ import annotations
 
 import argparse
@@ -127,6 +128,22 @@ def _schema(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_policy(args: argparse.Namespace) -> int:
+    try:
+        from .envs.train import DEFAULT_STEPS, goal_rate, train_policy
+    except ModuleNotFoundError as exc:  # the rl extra is missing: the message names it
+        raise ConfigError(str(exc)) from exc
+
+    steps = DEFAULT_STEPS if args.steps is None else args.steps
+    report = train_policy(args.study, out=args.out, algo=args.algo, steps=steps, seed=args.seed,
+                          shield=args.shield, cell=args.cell, progress=not args.no_progress)
+    print(report.summary())
+    reached, safe = goal_rate(args.study, report.path, report.algo, cell=args.cell)
+    print(f"{report.path}: deterministic, unfiltered, from the study's evaluation starts: goal reached "
+          f"{reached:.0%}, safe {safe:.0%}")
+    return 0
+
+
 def parser() -> argparse.ArgumentParser:
     """The argument parser of ``hocbf``."""
     from . import __version__
@@ -185,6 +202,19 @@ def parser() -> argparse.ArgumentParser:
     fit.add_argument("--run", default="run", help="the column of recording ids, if any (default: run)")
     fit.add_argument("--epochs", type=int, help="passes over the log (default: the study's epochs x rounds)")
     fit.set_defaults(func=_fit)
+
+    train = sub.add_parser("train-policy", help="train a go-to-goal policy (TRPO, the paper's, or PPO) on a study's "
+                                                "env, for [controller] name = \"policy\" (extra rl)")
+    train.add_argument("study", help="the study file whose system, goal, starts, dt and steps make the env")
+    train.add_argument("--algo", choices=("TRPO", "PPO"), default="TRPO", help="the algorithm (default TRPO)")
+    train.add_argument("--steps", type=int, help="environment steps (default: hocbf.envs.train.DEFAULT_STEPS)")
+    train.add_argument("--out", default="policy.zip", help="the policy file to write (default: policy.zip)")
+    train.add_argument("--seed", type=int, default=0, help="the seed: the same seed gives the same policy (default 0)")
+    train.add_argument("--cell", help="train on this sweep cell's plant (default: the nominal model)")
+    train.add_argument("--shield", action="store_true",
+                       help="train inside SafetyFilterWrapper: the study's nominal filter shields exploration")
+    train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    train.set_defaults(func=_train_policy)
 
     new = sub.add_parser("new-study", help="print (or write) a commented study file for a registered system")
     new.add_argument("--system", required=True, help="a systems plugin, e.g. unicycle (see: hocbf plugins)")

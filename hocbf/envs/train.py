@@ -1,0 +1,151 @@
+"""``hocbf train-policy``: a TRPO (sb3-contrib, the paper's) or PPO go-to-goal policy on a study's env,
+optionally shielded by the study's nominal safety filter."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ConfigError
+from .env import HocbfEnv, Reward, from_study
+from .wrapper import SafetyFilterWrapper
+
+#: ``hocbf train-policy``'s default budget (environment steps) and network
+DEFAULT_STEPS = 100_000
+NET_ARCH = [64, 64]
+ALGOS = ("TRPO", "PPO")
+
+
+@dataclass
+class TrainReport:
+    """What training saw: episodes' returns, steps with some ``h < 0``, filter interventions, CPU seconds."""
+
+    path: Path
+    algo: str
+    steps: int
+    shielded: bool
+    violations: int = 0
+    interventions: int = 0
+    returns: list[float] = field(default_factory=list)
+    reached: list[bool] = field(default_factory=list)
+    cpu_s: float = 0.0
+
+    def final_return(self, last: int = 10) -> float:
+        """Mean return of the ``last`` finished episodes (``nan`` before any)."""
+        return float(np.mean(self.returns[-last:])) if self.returns else float("nan")
+
+    def summary(self) -> str:
+        reached = np.mean(self.reached[-10:]) if self.reached else float("nan")
+        return (f"{self.algo} {self.steps} steps{' (shielded)' if self.shielded else ''}: "
+                f"{len(self.returns)} episodes, final return {self.final_return():.2f} (last 10), "
+                f"goal reached {reached:.0%} (last 10), {self.violations} steps with h < 0, "
+                f"{self.interventions} filter interventions, {self.cpu_s:.0f} s CPU -> {self.path}")
+
+
+def algorithm(algo: str):
+    """The sb3 / sb3-contrib class of ``algo`` (``"TRPO"`` or ``"PPO"``)."""
+    name = algo.upper()
+    if name == "TRPO":
+        from sb3_contrib import TRPO
+
+        return TRPO
+    if name == "PPO":
+        from stable_baselines3 import PPO
+
+        return PPO
+    raise ConfigError(f"--algo must be one of {list(ALGOS)}, got {algo!r}")
+
+
+def make_callback(report: TrainReport, total: int, progress: bool):
+    """An sb3 callback that counts violations, interventions and episode returns (and shows a tqdm bar)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+    from tqdm.auto import tqdm
+
+    class Recorder(BaseCallback):
+        def _on_training_start(self) -> None:
+            self.bar = tqdm(total=total, desc=f"train-policy {report.algo}", unit="step", disable=not progress)
+            self.running = np.zeros(self.training_env.num_envs)
+
+        def _on_step(self) -> bool:
+            self.bar.update(self.training_env.num_envs)
+            self.running += self.locals["rewards"]
+            for i, (done, info) in enumerate(zip(self.locals["dones"], self.locals["infos"])):
+                report.violations += int(info.get("violation", False))
+                report.interventions += int(info.get("intervened", False))
+                if done:
+                    report.returns.append(float(self.running[i]))
+                    report.reached.append(bool(info.get("reached_goal", False)))
+                    self.running[i] = 0.0
+            return True
+
+        def _on_training_end(self) -> None:
+            self.bar.close()
+
+    return Recorder()
+
+
+def train_policy(study: str | Path, out: str | Path = "policy.zip", algo: str = "TRPO", steps: int = DEFAULT_STEPS,
+                 seed: int = 0, shield: bool = False, cell: str | None = None, reward: Reward | None = None,
+                 progress: bool = True, quick: bool = False) -> TrainReport:
+    """Train on ``from_study(study, cell)`` (inside `SafetyFilterWrapper` of the study's nominal filter when
+    ``shield``), save the model to ``out``; seeded: the same arguments give the same policy (one thread)."""
+    import torch
+    from stable_baselines3.common.env_util import make_vec_env
+
+    if steps < 1:
+        raise ConfigError(f"--steps must be >= 1, got {steps}")
+    cls = algorithm(algo)
+    out = Path(out)
+    report = TrainReport(out, algo.upper(), steps, shield)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # reproducible (and fair on a shared machine)
+    start = time.process_time()
+    try:
+        def make() -> HocbfEnv:
+            env = from_study(study, cell=cell, quick=quick, reward=reward)
+            if shield:
+                from ..study import load_study
+                from ..study.scene import build_scene
+
+                config = load_study(study, quick=quick)
+                scene = build_scene(config, config.cells[0])
+                from ..safety_filter import SafetyFilter
+
+                return SafetyFilterWrapper(env, SafetyFilter(scene.nominal, scene.cbfs, None, scene.solver))
+            return env
+
+        venv = make_vec_env(make, n_envs=1, seed=seed)
+        n_steps = min(2048, max(64, steps))
+        model = cls("MlpPolicy", venv, seed=seed, n_steps=n_steps, batch_size=min(128, n_steps),
+                    policy_kwargs={"net_arch": list(NET_ARCH)}, device="cpu", verbose=0)
+        model.learn(total_timesteps=steps, callback=make_callback(report, steps, progress))
+        out.parent.mkdir(parents=True, exist_ok=True)
+        model.save(out)
+    finally:
+        torch.set_num_threads(threads)
+    report.cpu_s = time.process_time() - start
+    return report
+
+
+def goal_rate(study: str | Path, path: str | Path, algo: str = "TRPO", cell: str | None = None,
+              quick: bool = False) -> tuple[float, float]:
+    """The saved policy alone (no filter) from the study's evaluation starts: the fraction that reach the goal
+    within ``steps``, and the fraction that keep every ``h >= 0`` (one batched rollout)."""
+    import torch
+    from hocbf_plugins.policy_controller import PolicyController
+
+    from ..simulate import simulate
+    from ..study import load_study
+    from ..study.scene import build_scene
+
+    config = load_study(study, quick=quick)
+    cells = {c.name: c for c in config.cells}
+    scene = build_scene(config, cells[cell] if cell is not None else config.cells[0])
+    system = scene.real if cell is not None else scene.nominal
+    x0 = scene.eval_sampler(config.evaluation.starts, torch.Generator().manual_seed(config.evaluation.seed))
+    traj = simulate(system, PolicyController(scene.nominal, str(path), algo), x0, config.integration.dt,
+                    config.integration.steps, barriers=scene.barriers, goal=scene.goal, stop_on_goal=True,
+                    check_start=False)
+    return float(traj.reached_goal.double().mean()), float(traj.safe.double().mean())
