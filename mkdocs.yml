@@ -34,6 +34,7 @@ nav:
   - Writing a plugin: plugins.md
   - The math: math.md
   - Learning the remainder: learning.md
+  - Reinforcement learning: rl.md
   - Study files: studies.md
   - Results: results.md
   - Performance: performance.md

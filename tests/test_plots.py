@@ -35,6 +35,8 @@ def cheap_quick(path: Path) -> dict:
 
 @pytest.mark.parametrize("study_file", sorted(STUDIES.glob("*.toml")), ids=lambda p: p.stem)
 def test_figures_build_for_every_shipped_study(study_file, tmp_path):
+    if tomllib.loads(study_file.read_text()).get("controller", {}).get("name") == "policy":
+        pytest.importorskip("sb3_contrib", reason="the policy controller needs the rl extra")
     study = Study(parse_study(cheap_quick(study_file), str(study_file), quick=True))
     table = study.run(tmp_path, progress=False)
     written = plots.plot_run(tmp_path, formats=("png",))

@@ -118,9 +118,11 @@ def train_policy(study: str | Path, out: str | Path = "policy.zip", algo: str = 
 
         venv = make_vec_env(make, n_envs=1, seed=seed)
         n_steps = min(2048, max(64, steps))
+        total = -(-steps // n_steps) * n_steps  # sb3 collects whole rollouts of n_steps
         model = cls("MlpPolicy", venv, seed=seed, n_steps=n_steps, batch_size=min(128, n_steps),
                     policy_kwargs={"net_arch": list(NET_ARCH)}, device="cpu", verbose=0)
-        model.learn(total_timesteps=steps, callback=make_callback(report, steps, progress))
+        model.learn(total_timesteps=steps, callback=make_callback(report, total, progress))
+        report.steps = int(model.num_timesteps)
         out.parent.mkdir(parents=True, exist_ok=True)
         model.save(out)
     finally:
