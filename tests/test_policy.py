@@ -35,7 +35,9 @@ def smoke(tmp_path_factory):
 def test_trpo_smoke_training_saves_a_seeded_reproducible_policy(smoke, rl, tmp_path):
     from sb3_contrib import TRPO
 
-    assert smoke.path.is_file() and smoke.steps == 256  # whole rollouts of n_steps = 256 and smoke.violations >= 0 and smoke.cpu_s > 0
+    assert smoke.path.is_file() and smoke.steps == 256 and smoke.cpu_s > 0  # one rollout of n_steps = 256
+    assert len(smoke.returns) == 0 and 0 < smoke.violations <= 256  # 256 steps: no episode ends, the robot
+    # drives into the obstacle (185 steps with h < 0 at seed 5)
     again = rl.train_policy("studies/experiment1.toml", out=tmp_path / "again.zip", steps=256, seed=5, progress=False)
     a, b = TRPO.load(smoke.path).policy.state_dict(), TRPO.load(again.path).policy.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
@@ -44,12 +46,14 @@ def test_trpo_smoke_training_saves_a_seeded_reproducible_policy(smoke, rl, tmp_p
     assert not all(torch.equal(a[k], c[k]) for k in a)
 
 
-def test_ppo_and_shielded_training(rl, tmp_path):
-    bare = rl.train_policy("studies/experiment1.toml", out=tmp_path / "ppo.zip", algo="PPO", steps=128, seed=0,
-                           progress=False)
-    shielded = rl.train_policy("studies/experiment1.toml", out=tmp_path / "s.zip", algo="PPO", steps=128, seed=0,
+def test_shielded_training_sees_no_violation_and_ppo_trains(smoke, rl, tmp_path):
+    shielded = rl.train_policy("studies/experiment1.toml", out=tmp_path / "s.zip", steps=256, seed=5,
                                progress=False, shield=True)
-    assert bare.path.is_file() and shielded.shielded and shielded.interventions >= 0
+    assert smoke.violations > 0 and shielded.shielded
+    assert shielded.violations == 0 < shielded.interventions  # the same exploration, filtered
+    ppo = rl.train_policy("studies/experiment1.toml", out=tmp_path / "ppo.zip", algo="PPO", steps=128, seed=0,
+                          progress=False)
+    assert ppo.path.is_file() and ppo.algo == "PPO"
     with pytest.raises(ConfigError, match="--algo must be one of"):
         rl.train_policy("studies/experiment1.toml", out=tmp_path / "x.zip", algo="DQN", steps=8)
 

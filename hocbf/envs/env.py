@@ -106,10 +106,9 @@ class HocbfEnv(gym.Env):
         return self._obs(), float(reward), reached, self.count >= self.steps and not reached, info
 
 
-def from_study(path: str | Path, cell: str | None = None, quick: bool = False, reward: Reward | None = None,
-               imports: Sequence[str] = ()) -> HocbfEnv:
-    """The env of a study file: ``cell`` (a sweep cell's name) picks its plant (the real model) and barriers;
-    ``None``: the nominal model and the first cell's barriers. Training starts, ``dt``, ``steps`` and the goal."""
+def study_scene(path: str | Path, cell: str | None = None, quick: bool = False, imports: Sequence[str] = ()):
+    """``(config, scene, system)`` of a study file: ``cell`` (a sweep cell's name) and its plant (the real
+    model), or ``None``: the first cell and the nominal model."""
     from ..study import load_study
     from ..study.scene import build_scene
 
@@ -118,6 +117,17 @@ def from_study(path: str | Path, cell: str | None = None, quick: bool = False, r
     if cell is not None and cell not in cells:
         raise ConfigError(f"{path}: no sweep cell {cell!r}; the cells are {list(cells)}")
     scene = build_scene(config, cells[cell] if cell is not None else config.cells[0])
-    system = scene.real if cell is not None else scene.nominal
+    return config, scene, scene.real if cell is not None else scene.nominal
+
+
+def from_study(path: str | Path, cell: str | None = None, quick: bool = False, reward: Reward | None = None,
+               imports: Sequence[str] = ()) -> HocbfEnv:
+    """The env of a study file: ``cell`` (a sweep cell's name) picks its plant (the real model) and barriers;
+    ``None``: the nominal model and the first cell's barriers. Training starts, ``dt``, ``steps`` and the goal."""
+    return scene_env(*study_scene(path, cell, quick, imports), reward)
+
+
+def scene_env(config, scene, system: System, reward: Reward | None = None) -> HocbfEnv:
+    """The env of ``study_scene``'s triple: ``system``, the scene's barriers, goal and training starts."""
     return HocbfEnv(system, scene.barriers, scene.goal, scene.train_sampler, config.integration.dt,
                     config.integration.steps, reward)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError
-from .env import HocbfEnv, Reward, from_study
+from .env import HocbfEnv, Reward, scene_env, study_scene
 from .wrapper import SafetyFilterWrapper
 
 #: ``hocbf train-policy``'s default budget (environment steps) and network
@@ -103,18 +103,15 @@ def train_policy(study: str | Path, out: str | Path = "policy.zip", algo: str = 
     torch.set_num_threads(1)  # reproducible (and fair on a shared machine)
     start = time.process_time()
     try:
+        from ..safety_filter import SafetyFilter
+
         def make() -> HocbfEnv:
-            env = from_study(study, cell=cell, quick=quick, reward=reward)
-            if shield:
-                from ..study import load_study
-                from ..study.scene import build_scene
-
-                config = load_study(study, quick=quick)
-                scene = build_scene(config, config.cells[0])
-                from ..safety_filter import SafetyFilter
-
-                return SafetyFilterWrapper(env, SafetyFilter(scene.nominal, scene.cbfs, None, scene.solver))
-            return env
+            config, scene, system = study_scene(study, cell, quick)
+            env = scene_env(config, scene, system, reward)
+            if not shield:
+                return env
+            # the shield is the study's nominal filter (what a designer has); the policy's action is its k
+            return SafetyFilterWrapper(env, SafetyFilter(scene.nominal, scene.cbfs, None, scene.solver))
 
         venv = make_vec_env(make, n_envs=1, seed=seed)
         n_steps = min(2048, max(64, steps))
@@ -139,13 +136,8 @@ def goal_rate(study: str | Path, path: str | Path, algo: str = "TRPO", cell: str
     from hocbf_plugins.policy_controller import PolicyController
 
     from ..simulate import simulate
-    from ..study import load_study
-    from ..study.scene import build_scene
 
-    config = load_study(study, quick=quick)
-    cells = {c.name: c for c in config.cells}
-    scene = build_scene(config, cells[cell] if cell is not None else config.cells[0])
-    system = scene.real if cell is not None else scene.nominal
+    config, scene, system = study_scene(study, cell, quick)
     x0 = scene.eval_sampler(config.evaluation.starts, torch.Generator().manual_seed(config.evaluation.seed))
     traj = simulate(system, PolicyController(scene.nominal, str(path), algo), x0, config.integration.dt,
                     config.integration.steps, barriers=scene.barriers, goal=scene.goal, stop_on_goal=True,
