@@ -73,3 +73,15 @@ class PolicyController(Controller):
 
     def __repr__(self) -> str:
         return f"PolicyController({self.path!r}, algo={self.algo})"
+
+
+def _register() -> None:
+    """``policy`` for the studies that import this module (``[study] imports``) where the package's entry
+    point is not installed yet; an installed entry point (the same class) is left as it is."""
+    from hocbf import plugins, register
+
+    if "policy" not in plugins("controllers"):
+        register("controllers", "policy", PolicyController)
+
+
+_register()

@@ -80,6 +80,8 @@ def test_base_study_loads(tmp_path):
 
 @pytest.mark.parametrize("path", STUDIES, ids=lambda p: p.stem)
 def test_shipped_studies_validate(path):
+    if 'name = "policy"' in path.read_text():
+        pytest.importorskip("sb3_contrib", reason="the policy controller needs the rl extra")
     for quick in (False, True):
         config = load_study(path, quick=quick)
         build_scene(config, config.cells[0])
