@@ -19,6 +19,8 @@ def test_every_paper_study_is_shipped():
 @pytest.mark.parametrize("path", STUDIES, ids=lambda p: p.stem)
 def test_quick_run(path, tmp_path, capsys):
     pytest.importorskip("hocbf.learning.trainer", reason="hocbf.learning (train_residuals) is not installed yet")
+    if 'name = "policy"' in path.read_text():
+        pytest.importorskip("sb3_contrib", reason="the policy controller needs the rl extra")
     config = load_study(path, quick=True)
     assert main(["run", str(path), "--quick", "--out", str(tmp_path), "--no-progress"]) == 0
     printed = capsys.readouterr().out
