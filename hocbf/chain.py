@@ -34,11 +34,17 @@ def sample_states(system: System, n: int = 64, seed: int = 0, scale: float = 2.0
 
 
 def detect_relative_degree(system: System, barrier: Barrier, x: Tensor, t: Tensor,
-                           tol: float = 1e-8, max_degree: int = 6) -> int:
-    """The first ``j`` with ``L_g L_f^(j-1) h ≠ 0`` on the sample states (above ``tol``)."""
+                           tol: float = 1e-8, max_degree: int = 6, q: int | None = None) -> int:
+    """The first ``j`` with ``L_g L_f^(j-1) h ≠ 0`` on the sample states (above ``tol``).
+
+    For a vector barrier of ``q`` rows, every row must have the same ``j``; rows that differ (or
+    have none) are named in the error.
+    """
+    names = barrier.row_names(q)
+    found: list[int | None] = [None] * len(names)
     for j in range(1, max_degree + 1):
         try:
-            gain = lie_gain(system, barrier, j, x, t)
+            gain = lie_gain(system, barrier, j, x, t, vector=q is not None)
         except HocbfError:
             raise
         except Exception as exc:  # a raw torch error: name the function and the pattern
@@ -46,11 +52,22 @@ def detect_relative_degree(system: System, barrier: Barrier, x: Tensor, t: Tenso
         if not bool(torch.isfinite(gain).all()):
             raise NonFiniteError(f"L_g L_f^{j - 1} h of {barrier.name} on {system.name} is NaN/inf on sample states: "
                                  "a derivative of f, g or h is not defined there")
-        if float(gain.abs().max()) > tol:
-            return j
-    raise RelativeDegreeError(
-        f"{barrier.name} has no relative degree <= {max_degree} on {system.name}: "
-        f"L_g L_f^j h vanishes on every sample state (tolerance {tol})")
+        nonzero = (gain.abs().reshape(gain.shape[0], len(names), -1) > tol).any(2).any(0).tolist()
+        found = [j if (r is None and nz) else r for r, nz in zip(found, nonzero)]
+        if all(r is not None for r in found):
+            break
+    missing = [name for name, r in zip(names, found) if r is None]
+    if missing:
+        raise RelativeDegreeError(
+            f"{', '.join(missing)} has no relative degree <= {max_degree} on {system.name}: "
+            f"L_g L_f^j h vanishes on every sample state (tolerance {tol})")
+    if len(set(found)) > 1:
+        rows = ", ".join(f"{name}: {r}" for name, r in zip(names, found))
+        raise RelativeDegreeError(
+            f"the rows of the vector barrier {barrier.name} have different relative degrees on {system.name} "
+            f"({rows}): hocbf needs one relative degree per barrier; split the rows of other degrees into "
+            "another barrier")
+    return found[0]
 
 
 class HOCBF:
@@ -58,6 +75,11 @@ class HOCBF:
 
     ``ψ_0 = h``, ``ψ_j = ψ_{j-1}' + c_j α_j(ψ_{j-1})``; the constraint is ``ψ_r >= 0``,
     i.e. ``a·u >= b`` with ``a = L_g ψ_{r-1}`` (paper eq. 8).
+
+    A vector barrier (``h: (B, q)``) gives q rows, each its own chain; ``alphas`` and ``c`` are
+    then shared by all rows, or given per row as a list of q lists (each: one entry per order,
+    or one entry for all orders), e.g. ``c=[[1.0], [2.0]]``. Its jet is ``values: (B, q, r)``,
+    and `constraint` returns ``a: (B, q, m)``, ``b: (B, q)``; ``row_names`` names the rows.
 
     Args:
         alphas: one class-K function per order (or one for all; names such as ``"linear"``).
@@ -75,8 +97,16 @@ class HOCBF:
                               f"{type(barrier).__name__} and {type(system).__name__}")
         self.barrier, self.system = barrier, system
         x, t = samples if samples is not None else sample_states(system)
-        check_shapes(system, barrier, x, t)
-        detected = detect_relative_degree(system, barrier, x, t, tol)
+        self.q = check_shapes(system, barrier, x, t)
+        labels = barrier.labels
+        if labels is not None and (self.q is None or len(labels) != self.q
+                                   or not all(isinstance(v, str) for v in labels)):
+            what = "a scalar h (B,)" if self.q is None else f"q = {self.q} rows (h: (B, {self.q}))"
+            raise ConfigError(f"{barrier.name}.labels must be {self.q} strings, one per row, for {what}; "
+                              f"got {list(labels)!r}")
+        #: the names of the rows, in order: ``[name]`` or ``name[label]`` per row
+        self.row_names = barrier.row_names(self.q)
+        detected = detect_relative_degree(system, barrier, x, t, tol, q=self.q)
         declared = relative_degree if relative_degree is not None else barrier.relative_degree
         if declared is not None and (isinstance(declared, bool) or not isinstance(declared, int) or declared < 1):
             raise RelativeDegreeError(f"{barrier.name} relative degree must be an integer >= 1, got {declared!r}")
@@ -86,19 +116,21 @@ class HOCBF:
                 f"L_g L_f^{detected - 1} h is not zero on sample states (detected {detected}); "
                 "fix the declaration or the barrier")
         r = self.relative_degree = detected
-        self.alphas = [as_class_k(a) for a in _per_order(alphas, r, "alphas")]
+        # per order: one value for every row, or a tuple of q (one per row)
+        self.alphas = [_each(as_class_k, a) for a in _per_row(alphas, r, self.q, "alphas")]
         for j, alpha in enumerate(self.alphas):
-            check_class_k(alpha, f"HOCBF alphas[{j}] of {barrier.name}")
-        constants = _per_order(c, r, "c")
-        if any(isinstance(v, (str, bool)) for v in constants):
+            for i, a in enumerate(alpha if isinstance(alpha, tuple) else (alpha,)):
+                check_class_k(a, f"HOCBF alphas[{j}] of {self.row_names[i] if isinstance(alpha, tuple) else barrier.name}")
+        constants = _per_row(c, r, self.q, "c")
+        if any(isinstance(v, (str, bool)) for cj in constants for v in (cj if isinstance(cj, tuple) else (cj,))):
             raise ConfigError(f"HOCBF constants c must be numbers, got c = {c!r}")
-        self.c = _numbers(constants, "HOCBF constants c")
-        bad = [v for v in self.c if not 0 < v < math.inf]
+        self.c = [_each(lambda v: _numbers([v], "HOCBF constants c")[0], cj) for cj in constants]
+        bad = [v for cj in self.c for v in (cj if isinstance(cj, tuple) else (cj,)) if not 0 < v < math.inf]
         if bad:
             raise ConfigError(f"HOCBF constants c_j must be > 0 and finite, got c = {self.c}")
         self.K: list[float] | None = None
         self._complex_poles = False
-        self._jet = jet_function(system, barrier, r)
+        self._jet = jet_function(system, barrier, r, vector=self.q is not None)
 
     @classmethod
     def exponential(cls, barrier: Barrier, system: System, K: Sequence[float], **kwargs) -> HOCBF:
@@ -143,15 +175,17 @@ class HOCBF:
         x0 = _check_starts(name, system, x0)
         r, t = probe.relative_degree, torch.full((x0.shape[0],), float(t0), dtype=x0.dtype)
         jet = probe.jet(x0, t)
-        if not bool((jet.values[:, 0] > 0).all()):
-            raise ConfigError(f"{name}: {int((jet.values[:, 0] <= 0).sum())} start(s) are not in "
-                              f"Int(C_1) (h <= 0 for {barrier.name})")
+        if not bool((jet.values[..., 0] > 0).all()):
+            outside = (jet.values[..., 0] <= 0).reshape(x0.shape[0], -1)
+            rows = [n for n, bad in zip(probe.row_names, outside.any(0).tolist()) if bad]
+            raise ConfigError(f"{name}: {int(outside.any(1).sum())} start(s) are not in "
+                              f"Int(C_1) (h <= 0 for {', '.join(rows)})")
         u = controller(x0, t) if controller is not None else torch.zeros(x0.shape[0], system.control_dim, dtype=x0.dtype)
         if not isinstance(u, Tensor) or tuple(u.shape) != (x0.shape[0], system.control_dim):
             got = tuple(u.shape) if isinstance(u, Tensor) else type(u).__name__
             raise ShapeError(f"{name}: controller(x0, t) returned {got}, expected {(x0.shape[0], system.control_dim)}")
-        h_series = taylor.from_derivatives([*jet.values.unbind(1), jet.top(u.to(x0.dtype))])
-        finite = torch.stack([torch.isfinite(v) for v in h_series], 1).all(1)
+        h_series = taylor.from_derivatives([*jet.values.unbind(-1), jet.top(u.to(x0.dtype))])
+        finite = torch.stack([torch.isfinite(v).reshape(x0.shape[0], -1).all(1) for v in h_series], 1).all(1)
         if not bool(finite.all()):
             i = int(torch.nonzero(~finite)[0])
             raise NonFiniteError(f"{name}: h or a derivative of it is NaN/inf at start {i} (x0 = {x0[i].tolist()}), "
@@ -159,39 +193,52 @@ class HOCBF:
         psi, c = h_series, []
         for j in range(r):
             value, rate = psi[0], psi[1]
-            ratio = -rate / probe.alphas[j](value)
+            ratio = -rate / _apply(probe.alphas[j], value)
             if not bool(torch.isfinite(ratio).all()):
-                i = int(torch.nonzero(~torch.isfinite(ratio))[0])
+                i = int(torch.nonzero(~torch.isfinite(ratio.reshape(x0.shape[0], -1)).all(1))[0])
                 raise NonFiniteError(f"{name}: psi_{j} or its rate is NaN/inf at start {i} (x0 = {x0[i].tolist()}), "
                                      f"so c_{j + 1} has no finite bound there")
-            c.append(max(0.0, float(ratio.max())) + margin)
+            bound = ratio.max(0).values.clamp(min=0.0) + margin  # per row for q rows
+            c.append(float(bound) if bound.dim() == 0 else tuple(bound.tolist()))
             psi = _chain_step(psi, probe.alphas[j], c[-1])
         probe.c = c
         return probe
 
+    @property
+    def rows(self) -> int:
+        """How many constraint rows this HOCBF gives: 1, or q for a vector barrier."""
+        return 1 if self.q is None else self.q
+
     def jet(self, x: Tensor, t: Tensor) -> Jet:
         """The nominal jet of ``h`` at ``x: (B, n)``, ``t: (B,)``."""
         try:
-            return self._jet(x, t)
+            jet = self._jet(x, t)
         except HocbfError:
             raise
         except Exception as exc:  # a raw torch error: name the function and the pattern
             raise_diagnosed(self.system, self.barrier, x, t, exc)
+        want = (self.relative_degree,) if self.q is None else (self.q, self.relative_degree)
+        if tuple(jet.values.shape[1:]) != want:
+            was = "(B,)" if self.q is None else f"(B, {self.q})"
+            raise ShapeError(f"{self.barrier.name}.h(x, t) changed shape: it returned {was} at set-up and now "
+                             f"{(x.shape[0], *jet.values.shape[1:-1])}; a barrier keeps its number of rows")
+        return jet
 
     def psi(self, x: Tensor, t: Tensor, residual: ResidualModel | None = None) -> Tensor:
-        """All ``ψ_0 … ψ_{r-1}``: ``(B, r)``."""
+        """All ``ψ_0 … ψ_{r-1}``: ``(B, r)`` (``(B, q, r)`` for q rows)."""
         if self._complex_poles:
             raise ConfigError(f"{self}: ECBF gains with complex poles define no real HOCBF sets psi_j")
         jet = self._corrected(self.jet(x, t), x, t, residual)[0]
-        psi, out = taylor.from_derivatives(list(jet.values.unbind(1))), []
+        psi, out = taylor.from_derivatives(list(jet.values.unbind(-1))), []
         for j in range(self.relative_degree):
             out.append(psi[0])
             if j < self.relative_degree - 1:
                 psi = _chain_step(psi, self.alphas[j], self.c[j])
-        return torch.stack(out, dim=1)
+        return torch.stack(out, dim=-1)
 
     def constraint(self, x: Tensor, t: Tensor, residual: ResidualModel | None = None) -> tuple[Tensor, Tensor]:
-        """The row ``a·u >= b``: ``a: (B, m)``, ``b: (B,)`` (a residual corrects the jet)."""
+        """The row ``a·u >= b``: ``a: (B, m)``, ``b: (B,)`` (q rows: ``(B, q, m)``, ``(B, q)``; a residual
+        corrects the jet)."""
         jet = self.jet(x, t)
         return self.constraint_from_jet(*self._corrected(jet, x, t, residual), x=x, nominal=jet)
 
@@ -209,7 +256,7 @@ class HOCBF:
         if self._complex_poles:  # the ECBF row itself: h^(r) + Σ k_j h^(j) >= 0
             b = -(jet.drift + jet.values @ torch.as_tensor(self.K, dtype=jet.values.dtype, device=jet.values.device))
         else:
-            series = taylor.from_derivatives([*jet.values.unbind(1), jet.drift])
+            series = taylor.from_derivatives([*jet.values.unbind(-1), jet.drift])
             for j in range(self.relative_degree):
                 series = _chain_step(series, self.alphas[j], self.c[j])
             b = -series[0]
@@ -217,6 +264,12 @@ class HOCBF:
         if margin is not None:
             b = b + margin
         return a, b
+
+    def block(self, a: Tensor, b: Tensor, jet: Jet) -> tuple[Tensor, Tensor, Tensor]:
+        """Rows ``a, b`` of this HOCBF and ``h`` from its jet as ``(B, k, m)``, ``(B, k)``, ``(B, k)``."""
+        if self.q is None:
+            return a[:, None], b[:, None], jet.values[:, :1]
+        return a, b, jet.values[..., 0]
 
     def _corrected(self, jet: Jet, x: Tensor, t: Tensor, residual: ResidualModel | None) -> tuple[Jet, Tensor | None]:
         if residual is None:
@@ -231,7 +284,8 @@ class HOCBF:
 
     def _raise_non_finite(self, jet: Jet, x: Tensor | None, nominal: Jet | None = None) -> None:
         def non_finite(j: Jet) -> Tensor:
-            return ~(torch.isfinite(j.values).all(1) & torch.isfinite(j.drift) & torch.isfinite(j.gain).all(1))
+            B = j.values.shape[0]
+            return ~torch.cat([torch.isfinite(v).reshape(B, -1) for v in (j.values, j.drift, j.gain)], 1).all(1)
 
         bad = non_finite(jet)
         where = "the class-K functions or the residual" if not bool(bad.any()) else (
@@ -263,11 +317,41 @@ def _check_starts(name: str, system: System, x0) -> Tensor:
     return x0
 
 
-def _chain_step(psi: taylor.Series, alpha: ClassK, c: float) -> taylor.Series:
-    """``ψ_j = ψ_{j-1}' + c α(ψ_{j-1})`` on series (one order shorter)."""
+def _chain_step(psi: taylor.Series, alpha: ClassK | tuple[ClassK, ...], c: float | tuple[float, ...]) -> taylor.Series:
+    """``ψ_j = ψ_{j-1}' + c α(ψ_{j-1})`` on series (one order shorter); a tuple ``alpha`` or ``c`` holds
+    one per row of ``(B, q)`` series (the rows are chained one by one)."""
+    if isinstance(alpha, tuple) or isinstance(c, tuple):
+        q = psi[0].shape[-1]
+        alphas = alpha if isinstance(alpha, tuple) else (alpha,) * q
+        cs = c if isinstance(c, tuple) else (c,) * q
+        cols = [_chain_step([p[..., i] for p in psi], a, ci) for i, (a, ci) in enumerate(zip(alphas, cs))]
+        return [torch.stack(terms, -1) for terms in zip(*cols)]
     # α∘p = p for the linear α (the ECBF's): the general composition would only add zeros
     comp = psi[:-1] if type(alpha) is Linear else taylor.compose(alpha.derivative, psi[:-1])
     return [d + c * a for d, a in zip(taylor.derivative(psi), comp)]
+
+
+def _apply(alpha: ClassK | tuple[ClassK, ...], value: Tensor) -> Tensor:
+    """``α(value)``, row by row for a tuple of q (``value: (B, q)``)."""
+    if not isinstance(alpha, tuple):
+        return alpha(value)
+    return torch.stack([a(value[..., i]) for i, a in enumerate(alpha)], -1)
+
+
+def _each(fn: Callable, value):
+    """``fn`` of a value, or of each entry of a per-row tuple."""
+    return tuple(fn(v) for v in value) if isinstance(value, tuple) else fn(value)
+
+
+def _per_row(value, r: int, q: int | None, name: str) -> list:
+    """`_per_order`, or for q rows given as q lists (``[[...], [...]]``) a tuple of q per order."""
+    nested = isinstance(value, (list, tuple)) and bool(value) and all(isinstance(v, (list, tuple)) for v in value)
+    if q is None or not nested:
+        return _per_order(value, r, name)
+    if len(value) != q:
+        raise ConfigError(f"HOCBF {name} per row needs {q} entries (one per row), got {len(value)}")
+    rows = [_per_order(v[0] if len(v) == 1 else v, r, f"{name}[{i}]") for i, v in enumerate(value)]
+    return [tuple(row[j] for row in rows) for j in range(r)]
 
 
 def _numbers(values, name: str) -> list[float]:

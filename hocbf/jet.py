@@ -8,7 +8,8 @@ evaluated on the jet, and a learned remainder corrects any order of it.
 The user's ``f``, ``g``, ``h`` are batched and their rows are independent (checked once at set-up,
 `hocbf.user_code`), so every Jacobian is block-diagonal over the batch: a forward-mode ``jvp``
 with the batched drift as tangent gives each row's directional derivative, and the gradient of
-the batch sum is each row's gradient. No per-sample ``vmap``: in-place writes into fresh
+the batch sum is each row's gradient. A vector barrier (``h: (B, q)``) gets each of its q rows'
+gradients from one forward pass and q backward passes (`torch.func.vjp`). No per-sample ``vmap``: in-place writes into fresh
 buffers, masks and ``torch.where`` work as they do outside the jet.
 """
 from __future__ import annotations
@@ -19,19 +20,24 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor
-from torch.func import grad, jvp
+from torch.func import grad, jvp, vjp
 
 from .barrier import Barrier
 from .errors import CastWarning
 from .system import System
 
 Fn = Callable[[Tensor, Tensor], Tensor]
+#: ``L_g φ = ∇φ · g`` for a scalar ``φ`` (``∇φ: (B, n)``) and for q rows (``(B, q, n)``)
+_GAIN = {2: "bn,bnm->bm", 3: "bqn,bnm->bqm"}
 Level = Callable[[Tensor, Tensor], tuple[Tensor, ...]]
 
 
 @dataclass
 class Jet:
-    """``values: (B, r)`` = ``h … h^(r-1)``; ``drift: (B,)`` and ``gain: (B, m)`` make ``h^(r)``."""
+    """``values: (B, r)`` = ``h … h^(r-1)``; ``drift: (B,)`` and ``gain: (B, m)`` make ``h^(r)``.
+
+    For a vector barrier of q rows: ``values: (B, q, r)``, ``drift: (B, q)``, ``gain: (B, q, m)``.
+    """
 
     values: Tensor
     drift: Tensor
@@ -39,11 +45,11 @@ class Jet:
 
     @property
     def relative_degree(self) -> int:
-        return self.values.shape[1]
+        return self.values.shape[-1]
 
     def top(self, u: Tensor) -> Tensor:
-        """``h^(r) = drift + gain·u``: ``(B,)`` for ``u: (B, m)``."""
-        return self.drift + (self.gain * u).sum(-1)
+        """``h^(r) = drift + gain·u``: ``(B,)`` (``(B, q)``) for ``u: (B, m)``."""
+        return self.drift + (self.gain * (u if self.gain.dim() == 2 else u[:, None])).sum(-1)
 
     def corrected(self, delta: Tensor | None, sigma: Tensor | None) -> Jet:
         """The jet plus a remainder: ``delta: (B, r)`` = ``Δ_1 … Δ_r``, ``sigma: (B, m)`` = ``Σ_r``."""
@@ -99,33 +105,48 @@ def levels(system: System, barrier: Barrier, order: int) -> Level:
     return level
 
 
-def _gradient_of_last(level: Level) -> Callable[[Tensor, Tensor], tuple[tuple[Tensor, Tensor], tuple[Tensor, ...]]]:
-    """``(x, t) → ((∇_x φ: (B, n), ∂_t φ: (B,)), values)`` for the last value ``φ`` of ``level``."""
+def _gradient_of_last(level: Level, vector: bool = False) -> Callable[[Tensor, Tensor],
+                                                                      tuple[tuple[Tensor, Tensor], tuple[Tensor, ...]]]:
+    """``(x, t) → ((∇_x φ: (B, n), ∂_t φ: (B,)), values)`` for the last value ``φ`` of ``level``;
+    ``((B, q, n), (B, q))`` for a ``vector`` one, ``φ: (B, q)`` (one forward pass, a backward pass per row)."""
 
     def last_sum(x: Tensor, t: Tensor) -> tuple[Tensor, tuple[Tensor, ...]]:
         values = level(x, t)
         return values[-1].sum(), values  # block-diagonal Jacobian: the sum's gradient is each row's
 
-    return grad(last_sum, argnums=(0, 1), has_aux=True)
+    if not vector:
+        return grad(last_sum, argnums=(0, 1), has_aux=True)
+
+    def gradient(x: Tensor, t: Tensor) -> tuple[tuple[Tensor, Tensor], tuple[Tensor, ...]]:
+        last, backward, values = vjp(lambda x_, t_: (lambda v: (v[-1], v))(level(x_, t_)), x, t, has_aux=True)
+        rows = []
+        for i in range(last.shape[1]):  # a loop over the q rows, not over states
+            cotangent = torch.zeros_like(last)
+            cotangent[:, i] = 1
+            rows.append(backward(cotangent))
+        return (torch.stack([gx for gx, _ in rows], 1), torch.stack([gt for _, gt in rows], 1)), values
+
+    return gradient
 
 
-def jet_function(system: System, barrier: Barrier, r: int) -> Callable[[Tensor, Tensor], Jet]:
-    """Batched ``(x: (B, n), t: (B,)) → Jet`` for relative degree ``r``, by autodiff."""
+def jet_function(system: System, barrier: Barrier, r: int, vector: bool = False) -> Callable[[Tensor, Tensor], Jet]:
+    """Batched ``(x: (B, n), t: (B,)) → Jet`` for relative degree ``r``, by autodiff (q rows: a vector jet)."""
     f, g = like_state(system.f, f"{system.name}.f"), like_state(system.g, f"{system.name}.g")
-    gradient = _gradient_of_last(levels(system, barrier, r))
+    gradient = _gradient_of_last(levels(system, barrier, r), vector)
 
     def jet(x: Tensor, t: Tensor) -> Jet:
         t = t.to(dtype=x.dtype, device=x.device)
         (gx, gt), values = gradient(x, t)
-        drift = (gx * f(x, t)).sum(-1) + gt
-        gain = torch.einsum("bn,bnm->bm", gx, g(x, t))
-        return Jet(torch.stack(values, dim=1), drift, gain)
+        fx = f(x, t)
+        drift = (gx * (fx if gx.dim() == 2 else fx[:, None])).sum(-1) + gt
+        gain = torch.einsum(_GAIN[gx.dim()], gx, g(x, t))
+        return Jet(torch.stack(values, dim=-1), drift, gain)
 
     return jet
 
 
-def lie_gain(system: System, barrier: Barrier, order: int, x: Tensor, t: Tensor) -> Tensor:
-    """``L_g h^(order-1)`` at ``x: (B, n)``: ``(B, m)`` (the relative-degree test)."""
+def lie_gain(system: System, barrier: Barrier, order: int, x: Tensor, t: Tensor, vector: bool = False) -> Tensor:
+    """``L_g h^(order-1)`` at ``x: (B, n)``: ``(B, m)`` (``(B, q, m)`` for q rows; the relative-degree test)."""
     t = t.to(dtype=x.dtype, device=x.device)
-    (gx, _), _ = _gradient_of_last(levels(system, barrier, order))(x, t)
-    return torch.einsum("bn,bnm->bm", gx, like_state(system.g, f"{system.name}.g")(x, t))
+    (gx, _), _ = _gradient_of_last(levels(system, barrier, order), vector)(x, t)
+    return torch.einsum(_GAIN[gx.dim()], gx, like_state(system.g, f"{system.name}.g")(x, t))

@@ -30,7 +30,10 @@ AUTO_BATCH = 1000
 @dataclass
 class FilterResult:
     """One filter step: ``u, u_nominal: (B, m)``, ``status: (B,)``, ``a: (B, q, m)``,
-    ``b: (B, q)``, ``h: (B, q)`` (the barriers' values), ``slack: (B, q)`` or ``None``."""
+    ``b: (B, q)``, ``h: (B, q)`` (the barriers' values), ``slack: (B, q)`` or ``None``.
+
+    The q columns are the filter's rows in order, named by `SafetyFilter.row_names` (a vector
+    barrier gives several: ``box[x_max]``)."""
 
     u: Tensor
     u_nominal: Tensor
@@ -42,7 +45,7 @@ class FilterResult:
 
 
 class SafetyFilter:
-    """``u* = argmin ½‖u − k‖²`` s.t. one HOCBF row per barrier and the system's input box.
+    """``u* = argmin ½‖u − k‖²`` s.t. one HOCBF row per barrier (q for a vector barrier) and the system's input box.
 
     ``k`` is the controller's ``k(x, t)``, or the ``u_nominal`` given to `filter` (a policy's
     action, a joystick): the controller may then be ``None``.
@@ -86,7 +89,9 @@ class SafetyFilter:
             raise ConfigError(f"SafetyFilter fast must be 'auto', True or False, got {fast!r}")
         self.controller = None if controller is None else as_controller(controller)
         self.solver: QPBackend
-        self.solver, self.solver_reason = choose_solver(solver, policy, len(self.cbfs), system.control_dim,
+        #: the names of the constraint rows (the columns of ``A``, ``b``, ``h``): a vector barrier gives several
+        self.row_names: list[str] = [name for cbf in self.cbfs for name in cbf.row_names]
+        self.solver, self.solver_reason = choose_solver(solver, policy, len(self.row_names), system.control_dim,
                                                         system.control_bounds is not None)
         self.residuals = self._check_residuals(residuals)
         self.fast: FastMode = fast
@@ -102,6 +107,9 @@ class SafetyFilter:
         if len(residuals) != len(self.cbfs):
             raise ConfigError(f"SafetyFilter got {len(residuals)} residual(s) for {len(self.cbfs)} HOCBF(s)")
         for cbf, res in zip(self.cbfs, residuals):
+            if res is not None and cbf.q is not None:
+                raise ConfigError(f"residual for the vector barrier {cbf.barrier.name} ({cbf.q} rows): residuals "
+                                  "correct scalar barriers only; pass None for it, or split its rows into barriers")
             if res is not None and res.relative_degree != cbf.relative_degree:
                 raise ConfigError(f"residual for {cbf.barrier.name} has relative degree {res.relative_degree}, "
                                   f"the HOCBF {cbf.relative_degree}")
@@ -161,9 +169,9 @@ class SafetyFilter:
         for cbf, res in zip(self.cbfs, self.residuals):
             jet = cbf.jet(x, t)
             corrected, margin = cbf._corrected(jet, x, t, res)
-            a, b = cbf.constraint_from_jet(corrected, margin, x, nominal=jet)
-            rows_a.append(a), rows_b.append(b), values.append(jet.values[:, 0])
-        return torch.stack(rows_a, 1), torch.stack(rows_b, 1), torch.stack(values, 1)
+            a, b, h = cbf.block(*cbf.constraint_from_jet(corrected, margin, x, nominal=jet), jet)
+            rows_a.append(a), rows_b.append(b), values.append(h)
+        return torch.cat(rows_a, 1), torch.cat(rows_b, 1), torch.cat(values, 1)
 
     def filter(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None) -> FilterResult:
         """Filter a batch ``x: (B, n)``, ``t: (B,)``; ``u_nominal: (B, m)`` replaces the controller's ``k``."""
@@ -211,17 +219,18 @@ class SafetyFilter:
         return None if step is None else step.fused_step(system, dt)
 
     def check_start(self, x0: Tensor, t0: Tensor) -> None:
-        """Warn when a start lies outside ``∩ C_j`` (some ``ψ_j < 0``), naming it."""
+        """Warn when a start lies outside ``∩ C_j`` (some ``ψ_j < 0``), naming it (and the row)."""
         for cbf, res in zip(self.cbfs, self.residuals):
-            psi = cbf.psi(x0, t0, res)
+            psi = cbf.psi(x0, t0, res).reshape(x0.shape[0], cbf.rows, cbf.relative_degree)
             bad = psi < 0
-            if bool(bad.any()):
-                i, j = (int(v) for v in torch.nonzero(bad)[0])
-                warnings.warn(
-                    f"{int(bad.any(1).sum())} start(s) lie outside the HOCBF sets of {cbf.barrier.name}: "
-                    f"e.g. start {i} has psi_{j} = {float(psi[i, j]):.3g} < 0; the filter may be conservative "
-                    "or infeasible there (HOCBF.for_initial_set picks c_j for a start set)",
-                    stacklevel=2)
+            for row, name in enumerate(cbf.row_names):
+                if bool(bad[:, row].any()):
+                    i, j = (int(v) for v in torch.nonzero(bad[:, row])[0])
+                    warnings.warn(
+                        f"{int(bad[:, row].any(1).sum())} start(s) lie outside the HOCBF sets of {name}: "
+                        f"e.g. start {i} has psi_{j} = {float(psi[i, row, j]):.3g} < 0; the filter may be conservative "
+                        "or infeasible there (HOCBF.for_initial_set picks c_j for a start set)",
+                        stacklevel=2)
 
     def label(self) -> str:
         """A short name: the barriers, the controller and the solver (no set-up)."""

@@ -22,7 +22,8 @@ Policy = Callable[[Tensor, Tensor], Tensor]
 class Trajectory:
     """A batch of rollouts: ``t: (T+1,)``, ``x: (B, T+1, n)``, ``u: (B, T, m)``,
     ``h: (B, T+1, q)`` (or ``None``), per state ``safe, reached_goal: (B,)`` bool,
-    ``min_h: (B,)``, ``steps, infeasible: (B,)`` int; ``tol`` is the safety tolerance."""
+    ``min_h: (B,)``, ``steps, infeasible: (B,)`` int; ``tol`` is the safety tolerance; ``h_names``
+    names the q columns of ``h`` (a vector barrier gives several: ``box[x_max]``)."""
 
     t: Tensor
     x: Tensor
@@ -34,6 +35,7 @@ class Trajectory:
     steps: Tensor
     infeasible: Tensor
     tol: float = 0.0
+    h_names: tuple[str, ...] = ()
 
     @property
     def batch(self) -> int:
@@ -74,8 +76,8 @@ class Recorder:
         rec.xs[:, 0] = x
         return rec
 
-    def trajectory(self, t0: float, dt: float, T: int, tol: float) -> Trajectory:
-        """The `Trajectory` of the first ``T`` steps."""
+    def trajectory(self, t0: float, dt: float, T: int, tol: float, h_names: Sequence[str] = ()) -> Trajectory:
+        """The `Trajectory` of the first ``T`` steps (``h_names``: the columns of ``h``)."""
         B, dtype = self.xs.shape[0], self.xs.dtype
         barriers = self.hs is not None
         min_h = self.min_h if barriers else torch.full((B,), float("nan"), dtype=dtype)
@@ -83,7 +85,21 @@ class Recorder:
             t=t0 + dt * torch.arange(T + 1, dtype=dtype), x=self.xs[:, : T + 1], u=self.us[:, :T],
             h=self.hs[:, : T + 1] if barriers else None,
             safe=min_h >= -tol if barriers else torch.ones(B, dtype=torch.bool), min_h=min_h,
-            reached_goal=self.reached, steps=self.n_steps, infeasible=self.infeasible, tol=tol)
+            reached_goal=self.reached, steps=self.n_steps, infeasible=self.infeasible, tol=tol, h_names=tuple(h_names))
+
+
+def barrier_values(barriers: Sequence[Barrier], x: Tensor, t: Tensor) -> Tensor:
+    """Every barrier's rows at ``x: (B, n)`` side by side: ``(B, q)`` (a vector barrier gives several)."""
+    return torch.cat([bar.h(x, t).reshape(x.shape[0], -1) for bar in barriers], 1)
+
+
+def barrier_names(barriers: Sequence[Barrier], x: Tensor, t: Tensor) -> list[str]:
+    """The names of the columns of `barrier_values` (one call of each ``h`` at ``x``)."""
+    names = []
+    for bar in barriers:
+        h = bar.h(x, t)
+        names += bar.row_names(h.shape[1] if h.dim() == 2 else None)
+    return names
 
 
 def rk4_step(system: System, x: Tensor, t: Tensor, u: Tensor, dt: float) -> Tensor:
@@ -122,13 +138,14 @@ def simulate(system: System, policy: Policy, x0: Tensor, dt: float, steps: int, 
     t = torch.full((B,), float(t0), dtype=dtype)
     if filt is not None and check_start:
         filt.check_start(x, t)
-    rec = Recorder.start(x, steps, system.control_dim, len(barriers))
+    names = barrier_names(barriers, x, t) if barriers else []
+    rec = Recorder.start(x, steps, system.control_dim, len(names))
     xs, us, hs, active, reached, n_steps, infeasible, min_h = (
         rec.xs, rec.us, rec.hs, rec.active, rec.reached, rec.n_steps, rec.infeasible, rec.min_h)
     T = steps
     for k in range(steps + 1):
         if barriers:
-            h = torch.stack([bar.h(x, t) for bar in barriers], dim=1)
+            h = barrier_values(barriers, x, t)
             hs[:, k] = h
             min_h.copy_(torch.where(active, torch.minimum(min_h, h.min(1).values), min_h))
         if goal is not None:
@@ -154,7 +171,7 @@ def simulate(system: System, policy: Policy, x0: Tensor, dt: float, steps: int, 
         us[:, k] = torch.where(active[:, None], u, us[:, k])
         t = t + dt
         xs[:, k + 1] = x
-    return rec.trajectory(t0, dt, T, tol)
+    return rec.trajectory(t0, dt, T, tol, names)
 
 
 def _fused_step(filt, system: System, dt: float, x0: Tensor, barriers: list[Barrier]) -> FusedRollout | None:

@@ -196,16 +196,22 @@ def check_rows(fn_name: str, fn: Fn, x: Tensor, t: Tensor, out: Tensor) -> None:
             f"not over the batch (a mean, sum, sort or cumsum over dim=0)")
 
 
-def check_shapes(system: System, barrier: Barrier, x: Tensor, t: Tensor) -> None:
+def check_shapes(system: System, barrier: Barrier, x: Tensor, t: Tensor) -> int | None:
     """Call the user's ``f``, ``g``, ``h`` once and name the one that fails, has the wrong shape or dtype, is
-    NaN/inf, mixes rows, or uses a pattern the autodiff jet cannot differentiate."""
+    NaN/inf, mixes rows, or uses a pattern the autodiff jet cannot differentiate; the number of rows ``q``
+    of a vector barrier (``h: (B, q)``), ``None`` for a scalar one (``h: (B,)``)."""
     B, n, m = x.shape[0], system.state_dim, system.control_dim
+    q = None
     for what, fn, want in (("f", system.f, (B, n)), ("g", system.g, (B, n, m)), ("h", barrier.h, (B,))):
         name = f"{barrier.name if what == 'h' else system.name}.{what}"
         out = call_watched(name, fn, x, t)
+        if what == "h" and isinstance(out, Tensor) and out.dim() == 2 and out.shape[0] == B and out.shape[1] >= 1:
+            q = out.shape[1]
+            want = (B, q)
         if not isinstance(out, Tensor) or tuple(out.shape) != want:
             got = tuple(out.shape) if isinstance(out, Tensor) else type(out).__name__
-            raise ShapeError(f"{name}(x, t) for x of shape {tuple(x.shape)} returned {got}, expected {want}")
+            also = " or (B, q) for q rows" if what == "h" else ""
+            raise ShapeError(f"{name}(x, t) for x of shape {tuple(x.shape)} returned {got}, expected {want}{also}")
         if not out.is_floating_point():
             raise ShapeError(f"{name}(x, t) returned a {out.dtype} tensor, expected a float tensor of the states' "
                              f"dtype ({x.dtype})")
@@ -216,6 +222,7 @@ def check_shapes(system: System, barrier: Barrier, x: Tensor, t: Tensor) -> None
             raise NonFiniteError(f"{name}(x, t) is NaN/inf at sample state {x[i].tolist()} (t = {float(t[i])}); "
                                  "fix it, or pass samples=(x, t) from the states where it is defined")
         check_rows(name, fn, x, t, out)
+    return q
 
 
 def _differentiate(fn: Fn, x: Tensor, t: Tensor) -> None:

@@ -47,7 +47,7 @@ class Kernel:
 
 def fused_qp(source: SafetyFilter, qp_mode: QPMode) -> tuple[str | None, str]:
     """The QP the generated code solves (``"row"``, ``"scalar"`` or ``None``: the backend) and why."""
-    m, q, solver = source.system.control_dim, len(source.cbfs), source.solver
+    m, q, solver = source.system.control_dim, len(source.row_names), source.solver
     if solver.max_constraints is not None and q > solver.max_constraints and qp_mode != "fused":
         return None, f"backend {solver.name!r} refuses {q} rows (its error is raised at call time)"
     if qp_mode == "solver":
@@ -63,7 +63,7 @@ def fused_qp(source: SafetyFilter, qp_mode: QPMode) -> tuple[str | None, str]:
 
 def make_spec(source: SafetyFilter, qp_mode: QPMode) -> StepSpec:
     """The kernel's sizes, inputs (``x, t`` and the residuals' ``r``), box and fused QP."""
-    n, m, q = source.system.state_dim, source.system.control_dim, len(source.cbfs)
+    n, m, q = source.system.state_dim, source.system.control_dim, len(source.row_names)
     inputs = {"x": n, "t": 0}
     nr = sum(c.relative_degree + m + 1 for c, r in zip(source.cbfs, source.residuals) if r is not None)
     if nr:

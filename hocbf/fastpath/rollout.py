@@ -19,7 +19,7 @@ from torch import Tensor
 from ..barrier import Barrier
 from ..errors import NonFiniteError
 from ..goal import BoxGoal
-from ..simulate import Recorder, Trajectory, rk4_step
+from ..simulate import Recorder, Trajectory, barrier_values, rk4_step
 from ..system import System
 from .cbuild import BuildError
 from .codegen import Layout, StepSpec, c_kernel
@@ -128,7 +128,7 @@ def simulate_fused(step: FusedStep, system: System, x0: Tensor, dt: float, steps
         if out is not None and bad < 0:
             step.record(B, q, out.data_ptr(), W, off_h, ptr["active"], ptr["hs"] + 8 * k * q, hs_stride, ptr["min_h"])
         else:  # the last state, or a non-finite constraint: h as `simulate` computes it
-            h = torch.stack([bar.h(x, t) for bar in barriers], dim=1)
+            h = barrier_values(barriers, x, t)
             hs[:, k] = h
             min_h.copy_(torch.where(active, torch.minimum(min_h, h.min(1).values), min_h))
         if box is not None:
@@ -156,7 +156,7 @@ def simulate_fused(step: FusedStep, system: System, x0: Tensor, dt: float, steps
             raise NonFiniteError(f"simulation of {system.name} became NaN/inf at step {k}, state {nonfinite} "
                                  f"(x = {x[nonfinite].tolist()}, u = {u.tolist()}): check f, g and the policy")
         t.add_(dt)
-    return rec.trajectory(t0, dt, T, tol)
+    return rec.trajectory(t0, dt, T, tol, fast.source.row_names)
 
 
 def _box_goal(goal: Callable[[Tensor], Tensor] | None) -> tuple[Tensor, Tensor, Tensor] | None:

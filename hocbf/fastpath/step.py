@@ -27,10 +27,10 @@ def step_function(source: SafetyFilter, traced_controller: bool) -> Callable[...
                 corrected = jet.corrected(r[:, off:off + rd], r[:, off + rd:off + rd + m])
                 margin = r[:, off + rd + m]
                 off += rd + m + 1
-            a, b = cbf.row_from_jet(corrected, margin)
-            rows_a.append(a), rows_b.append(b), values.append(jet.values[:, 0])
+            a, b, h = cbf.block(*cbf.row_from_jet(corrected, margin), jet)
+            rows_a.append(a), rows_b.append(b), values.append(h)
         u = controller(x, t) if k is None else k
-        return u, torch.stack(rows_a, 1), torch.stack(rows_b, 1), torch.stack(values, 1)
+        return u, torch.cat(rows_a, 1), torch.cat(rows_b, 1), torch.cat(values, 1)
 
     # make_fx needs the exact arity
     if any(res is not None for res in residuals):
