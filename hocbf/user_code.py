@@ -205,12 +205,14 @@ def check_shapes(system: System, barrier: Barrier, x: Tensor, t: Tensor) -> int 
     for what, fn, want in (("f", system.f, (B, n)), ("g", system.g, (B, n, m)), ("h", barrier.h, (B,))):
         name = f"{barrier.name if what == 'h' else system.name}.{what}"
         out = call_watched(name, fn, x, t)
-        if what == "h" and isinstance(out, Tensor) and out.dim() == 2 and out.shape[0] == B and out.shape[1] >= 1:
+        # (B, 1) is a vector barrier only when declared (labels): else it is taken for a slip of keepdim
+        if what == "h" and isinstance(out, Tensor) and out.dim() == 2 and out.shape[0] == B and (
+                out.shape[1] >= 2 or (out.shape[1] == 1 and barrier.labels is not None)):
             q = out.shape[1]
             want = (B, q)
         if not isinstance(out, Tensor) or tuple(out.shape) != want:
             got = tuple(out.shape) if isinstance(out, Tensor) else type(out).__name__
-            also = " or (B, q) for q rows" if what == "h" else ""
+            also = " or (B, q) for q rows (one row: declare labels)" if what == "h" else ""
             raise ShapeError(f"{name}(x, t) for x of shape {tuple(x.shape)} returned {got}, expected {want}{also}")
         if not out.is_floating_point():
             raise ShapeError(f"{name}(x, t) returned a {out.dtype} tensor, expected a float tensor of the states' "

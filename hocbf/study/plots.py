@@ -20,6 +20,7 @@ from matplotlib.patches import Patch  # noqa: E402
 from matplotlib.ticker import FixedLocator, FuncFormatter, NullLocator  # noqa: E402
 
 from ..errors import ConfigError, HocbfError  # noqa: E402
+from ..simulate import barrier_values  # noqa: E402
 from . import results  # noqa: E402
 from . import style as st  # noqa: E402
 from .config import Cell, StudyConfig, parse_study  # noqa: E402
@@ -105,7 +106,7 @@ def obstacle_fields(config: StudyConfig, cell: Cell, xlim: tuple, ylim: tuple, t
     def field(t: float) -> np.ndarray:
         tt = torch.full((n * n,), float(t), dtype=torch.float64)
         with torch.no_grad():
-            h = torch.stack([b.h(x, tt) for b in barriers], 1).min(1).values
+            h = barrier_values(barriers, x, tt).min(1).values
         return h.numpy().reshape(n, n)
 
     t0 = times[0] if len(times) else 0.0
