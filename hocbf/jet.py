@@ -9,7 +9,7 @@ The user's ``f``, ``g``, ``h`` are batched and their rows are independent (check
 `hocbf.user_code`), so every Jacobian is block-diagonal over the batch: a forward-mode ``jvp``
 with the batched drift as tangent gives each row's directional derivative, and the gradient of
 the batch sum is each row's gradient. A vector barrier (``h: (B, q)``) gets each of its q rows'
-gradients from one forward pass and q backward passes (`torch.func.vjp`). No per-sample ``vmap``: in-place writes into fresh
+gradients from one forward pass and q backward passes (`torch.func.vjp`, vmapped over the q cotangents). No per-sample ``vmap``: in-place writes into fresh
 buffers, masks and ``torch.where`` work as they do outside the jet.
 """
 from __future__ import annotations
@@ -108,7 +108,8 @@ def levels(system: System, barrier: Barrier, order: int) -> Level:
 def _gradient_of_last(level: Level, vector: bool = False) -> Callable[[Tensor, Tensor],
                                                                       tuple[tuple[Tensor, Tensor], tuple[Tensor, ...]]]:
     """``(x, t) → ((∇_x φ: (B, n), ∂_t φ: (B,)), values)`` for the last value ``φ`` of ``level``;
-    ``((B, q, n), (B, q))`` for a ``vector`` one, ``φ: (B, q)`` (one forward pass, a backward pass per row)."""
+    ``((B, q, n), (B, q))`` for a ``vector`` one, ``φ: (B, q)``: one forward pass, and the q backward passes
+    batched by ``vmap`` over the cotangents (one by one where a backward op has no batching rule)."""
 
     def last_sum(x: Tensor, t: Tensor) -> tuple[Tensor, tuple[Tensor, ...]]:
         values = level(x, t)
@@ -117,10 +118,20 @@ def _gradient_of_last(level: Level, vector: bool = False) -> Callable[[Tensor, T
     if not vector:
         return grad(last_sum, argnums=(0, 1), has_aux=True)
 
+    batched = [True]  # the q backward passes as one vmap, until a backward op refuses vmap
+
     def gradient(x: Tensor, t: Tensor) -> tuple[tuple[Tensor, Tensor], tuple[Tensor, ...]]:
         last, backward, values = vjp(lambda x_, t_: (lambda v: (v[-1], v))(level(x_, t_)), x, t, has_aux=True)
+        B, q = last.shape
+        if batched[0]:
+            eye = torch.eye(q, dtype=last.dtype, device=last.device)[:, None, :].expand(q, B, q)
+            try:
+                gx, gt = torch.vmap(backward)(eye)  # row i's cotangent is e_i on every state
+                return (gx.transpose(0, 1), gt.transpose(0, 1)), values
+            except Exception:  # noqa: BLE001 - a backward without a batching rule: one pass per row
+                batched[0] = False
         rows = []
-        for i in range(last.shape[1]):  # a loop over the q rows, not over states
+        for i in range(q):  # a loop over the q rows, not over states
             cotangent = torch.zeros_like(last)
             cotangent[:, i] = 1
             rows.append(backward(cotangent))

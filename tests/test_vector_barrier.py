@@ -265,3 +265,29 @@ def test_exponential_vector_barrier_equals_its_rows(K):
     for i in range(3):
         ai, bi = HOCBF.exponential(Row(vector, i), system, K).constraint(x, t)
         assert torch.allclose(a[:, i], ai, atol=1e-12, rtol=0) and torch.allclose(b[:, i], bi, atol=1e-12, rtol=0)
+
+
+class Masked(Barrier):
+    """Rows written into a fresh buffer under masks and `torch.where` (the patterns the jet supports)."""
+
+    labels = ("ball", "slab", "wave")
+
+    def h(self, x, t):
+        out = torch.empty(x.shape[0], 3, dtype=x.dtype)
+        out[:, 0] = 4.0 - (x[:, :3] ** 2).sum(-1)
+        near = x[:, 0] > 0
+        out[:, 1] = 1.5 - x[:, 0]
+        out[near, 1] = 1.5 - x[near, 0] - 0.2 * x[near, 0] ** 2
+        out[:, 2] = torch.where(x[:, 2] > 0, x[:, 2] + 1.0, 1.0 + x[:, 2] - 0.1 * x[:, 2] ** 3)
+        return out
+
+
+@pytest.mark.parametrize("fast", [False, True])
+def test_masked_vector_barrier_equals_its_rows(fast):
+    system = DI3()
+    whole = SafetyFilter(system, HOCBF(Masked(), system, c=[1.0, 2.0]), Toward(), fast=fast)
+    split = split_filter(system, Masked(), [["linear"] * 2] * 3, [[1.0, 2.0]] * 3, fast)
+    x, t = states()
+    got, want = whole.filter(x, t), split.filter(x, t)
+    for name in ("a", "b", "h", "u"):
+        assert torch.allclose(getattr(got, name), getattr(want, name), atol=1e-12, rtol=0), name
