@@ -268,26 +268,36 @@ def test_exponential_vector_barrier_equals_its_rows(K):
 
 
 class Masked(Barrier):
-    """Rows written into a fresh buffer under masks and `torch.where` (the patterns the jet supports)."""
+    """Branches by `torch.where`; untraceable: rows written into a fresh buffer, one under a boolean mask
+    (autodiff takes those; the fast path falls back on them, for scalar barriers as well)."""
 
     labels = ("ball", "slab", "wave")
 
+    def __init__(self, traceable: bool = True) -> None:
+        super().__init__()
+        self.traceable = traceable
+
     def h(self, x, t):
-        out = torch.empty(x.shape[0], 3, dtype=x.dtype)
-        out[:, 0] = 4.0 - (x[:, :3] ** 2).sum(-1)
         near = x[:, 0] > 0
-        out[:, 1] = 1.5 - x[:, 0]
+        ball = 4.0 - (x[:, :3] ** 2).sum(-1)
+        slab = torch.where(near, 1.5 - x[:, 0] - 0.2 * x[:, 0] ** 2, 1.5 - x[:, 0])
+        wave = torch.where(x[:, 2] > 0, x[:, 2] + 1.0, 1.0 + x[:, 2] - 0.1 * x[:, 2] ** 3)
+        if self.traceable:
+            return torch.stack([ball, slab, wave], 1)
+        out = torch.empty(x.shape[0], 3, dtype=x.dtype)
+        out[:, 0], out[:, 1], out[:, 2] = ball, 1.5 - x[:, 0], wave
         out[near, 1] = 1.5 - x[near, 0] - 0.2 * x[near, 0] ** 2
-        out[:, 2] = torch.where(x[:, 2] > 0, x[:, 2] + 1.0, 1.0 + x[:, 2] - 0.1 * x[:, 2] ** 3)
         return out
 
 
-@pytest.mark.parametrize("fast", [False, True])
-def test_masked_vector_barrier_equals_its_rows(fast):
-    system = DI3()
-    whole = SafetyFilter(system, HOCBF(Masked(), system, c=[1.0, 2.0]), Toward(), fast=fast)
-    split = split_filter(system, Masked(), [["linear"] * 2] * 3, [[1.0, 2.0]] * 3, fast)
+@pytest.mark.parametrize("fast,traceable", [(False, False), (True, True)])
+def test_masked_vector_barrier_equals_its_rows(fast, traceable):
+    system, vector = DI3(), Masked(traceable)
+    whole = SafetyFilter(system, HOCBF(vector, system, c=[1.0, 2.0]), Toward(), fast=fast)
+    split = split_filter(system, vector, [["linear"] * 2] * 3, [[1.0, 2.0]] * 3, fast)
     x, t = states()
     got, want = whole.filter(x, t), split.filter(x, t)
     for name in ("a", "b", "h", "u"):
         assert torch.allclose(getattr(got, name), getattr(want, name), atol=1e-12, rtol=0), name
+    if fast:
+        assert whole.describe().startswith("rows: generated"), whole.describe()
