@@ -10,7 +10,7 @@ import torch
 from torch import Tensor
 
 from ..chain import sample_states
-from ..qp import QPProblem
+from ..qp import OPTIMAL, QPProblem, row_norms, violation
 from .plan import EXACT_SOLVERS, Kernel
 
 if TYPE_CHECKING:
@@ -60,13 +60,31 @@ def disagreement(source: SafetyFilter, kernel: Kernel, execute: Execute,
     if spec.qp is not None:
         exact = getattr(source.solver, "name", "") in EXACT_SOLVERS
         with torch.no_grad():
-            u = _policy_solver(source.solver)(QPProblem(k.to(torch.float64), A, b, lb, ub)).u
-        checks.append(("u", got[:, off["u"]:off["u"] + m], u, VALIDATION_TOL if exact else 1e-5))
+            ref = _policy_solver(source.solver)(QPProblem(k.to(torch.float64), A, b, lb, ub))
+        fused_u = got[:, off["u"]:off["u"] + m]
+        feasible = ref.status == OPTIMAL
+        checks.append(("u", fused_u[feasible], ref.u[feasible], VALIDATION_TOL if exact else 1e-5))
+        if not bool(feasible.all()):
+            # relaxed states: the least violation first (the policy's objective), then u. The torch
+            # backends solve stage 1 as an ε-regularized KKT system whose conditioning leaves u within
+            # ~1e-8 there; the fused dense QP (QR updates) is the more exact of the two
+            relaxed = ~feasible
+            problem = QPProblem(k.to(torch.float64)[relaxed], A[relaxed], b[relaxed])
+            unit = row_norms(problem.A)
+            checks.append(("row violation", violation(problem, fused_u[relaxed]) / unit,
+                           violation(problem, ref.u[relaxed]) / unit, VALIDATION_TOL))
+            checks.append(("u on relaxed states", fused_u[relaxed], ref.u[relaxed], RELAXED_TOL))
     for name, g, w, tol in checks:
+        if not g.numel():
+            continue
         err = float(((g - w).abs() / (1 + w.abs())).max())
         if not err <= tol:
             return f"its {name} differs from the autodiff filter's by {err:.3g} on sample states"
     return None
+
+
+#: how close ``u`` must come on relaxed (least-violation) states, whose violations match to `VALIDATION_TOL`
+RELAXED_TOL = 1e-6
 
 
 def _policy_solver(solver):
