@@ -137,6 +137,19 @@ def _check_values(path: Path, i: int, state: dict[str, Any], cfg: dict[str, Any]
         raise CheckpointError(f"{path} residual {i}: training_rows must be a count, got {rows!r}")
 
 
+def _check_outputs(path: Path, i: int, model: MLPResidual, n: int) -> None:
+    """Refuse a model whose remainder is NaN/inf at ``x = 0`` or seeded unit-scale states (absurd scales)."""
+    x = torch.cat([torch.zeros(1, n, dtype=torch.float64),
+                   torch.randn(16, n, generator=torch.Generator().manual_seed(0), dtype=torch.float64)])
+    with torch.no_grad():
+        rem = model(x, torch.zeros(len(x), dtype=torch.float64))
+    for name in ("delta", "sigma", "margin"):
+        value = getattr(rem, name)
+        if value is not None and not bool(torch.isfinite(value).all()):
+            raise CheckpointError(f"{path} residual {i}: its {name} is NaN/inf on unit-scale states (a damaged "
+                                  "weight or standardization); refusing it")
+
+
 def load_residuals(path: str | os.PathLike, cbfs: HOCBF | Sequence[HOCBF] | None = None, *,
                    system: System | None = None, barriers: Sequence[Barrier] | None = None,
                    features: Sequence[Features | None] | None = None) -> list[MLPResidual]:
@@ -171,9 +184,8 @@ def load_residuals(path: str | os.PathLike, cbfs: HOCBF | Sequence[HOCBF] | None
             model.load_state_dict(entry["state_dict"])
             _check_values(path, i, entry["state_dict"], cfg)
             n = system.state_dim if system is not None else meta.get("state_dim")
-            if isinstance(n, int):  # one forward pass: a config at odds with its weights fails here, not later
-                with torch.no_grad():
-                    model(torch.zeros(1, n, dtype=torch.float64), torch.zeros(1, dtype=torch.float64))
+            if isinstance(n, int):  # a config at odds with its weights fails here, not later
+                _check_outputs(path, i, model, n)
         except CheckpointError:
             raise
         except (IndexError, KeyError, RuntimeError, TypeError, ValueError) as exc:
