@@ -10,12 +10,15 @@ from .errors import (CastWarning, CheckpointError, ConfigError, HocbfError, Infe
 from .goal import BoxGoal
 from .jet import Jet
 from .qp import INFEASIBLE, OPTIMAL, RELAXED, QPBackend, QPProblem, QPResult
-from .registry import make, make_barrier, make_controller, make_solver, make_system, plugins, register
+from .registry import make, make_barrier, make_controller, make_plant, make_solver, make_system, plugins, register
 from .residual import Remainder, ResidualModel, ZeroResidual
 from .safety_filter import FilterResult, SafetyFilter
 from .simulate import Trajectory, rk4_step, simulate
 from .system import System
 from . import fastpath as _fastpath  # noqa: E402,F401 - registers the "fast" accelerator (hocbf.compiled)
+from .plant import ModelPlant, Plant, simulate_plant  # noqa: E402
+
+register("plants", "model", ModelPlant)  # built in (also the entry point hocbf.plants/model)
 
 __version__ = "0.1.0"
 
@@ -37,5 +40,5 @@ __all__ = [
     "NonFiniteError", "OPTIMAL", "RELAXED", "Power", "QPBackend", "QPProblem", "QPResult", "RelativeDegreeError",
     "Remainder", "ResidualModel", "SafetyFilter", "ShapeError", "System", "Trajectory", "UnknownPluginError",
     "UserCodeError", "ZeroResidual", "detect_relative_degree", "make", "make_barrier", "make_controller", "make_solver",
-    "make_system", "plugins", "register", "rk4_step", "simulate", *_LEARNING,
+    "make_plant", "make_system", "ModelPlant", "Plant", "plugins", "register", "rk4_step", "simulate", "simulate_plant", *_LEARNING,
 ]

@@ -13,7 +13,7 @@ class PluginConflictWarning(UserWarning):
     """Two installed distributions declare the same plugin name in one group."""
 
 
-GROUPS = ("systems", "barriers", "controllers", "solvers", "class_k", "residuals")
+GROUPS = ("systems", "barriers", "controllers", "solvers", "class_k", "residuals", "plants")
 
 
 @dataclass
@@ -130,3 +130,8 @@ def make_controller(name: str, /, **kwargs: Any) -> Any:
 def make_solver(name: str, /, **kwargs: Any) -> Any:
     """``make("solvers", name, **kwargs)``: a `QPBackend`."""
     return make("solvers", name, **kwargs)
+
+
+def make_plant(name: str, /, **kwargs: Any) -> Any:
+    """``make("plants", name, **kwargs)``: a `hocbf.plant.Plant`, e.g. ``make_plant("model", system="unicycle")``."""
+    return make("plants", name, **kwargs)

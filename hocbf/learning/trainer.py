@@ -23,6 +23,7 @@ from torch import Tensor
 
 from hocbf.chain import HOCBF
 from hocbf.errors import ConfigError
+from hocbf.plant import Plant, simulate_plant
 from hocbf.residual import ORDERS
 from hocbf.safety_filter import SafetyFilter
 from hocbf.simulate import simulate
@@ -288,7 +289,7 @@ def _fast(filt: SafetyFilter) -> dict[str, bool]:
     return {"fast": True} if getattr(filt, "fast", False) else {}
 
 
-def train_residuals(real: System, nominal_filter: SafetyFilter, sample_starts: Callable[[int, torch.Generator], Tensor],
+def train_residuals(real: System | Plant, nominal_filter: SafetyFilter, sample_starts: Callable[[int, torch.Generator], Tensor],
                     config: TrainConfig | None = None, goal: Callable[[Tensor], Tensor] | None = None,
                     t0: float = 0.0) -> TrainResult:
     """Learn one residual per barrier of ``nominal_filter`` from rollouts of ``real`` (paper Algorithm 1, in rounds).
@@ -318,8 +319,12 @@ def train_residuals(real: System, nominal_filter: SafetyFilter, sample_starts: C
                                 **_fast(nominal_filter))
             x0 = sample_starts(n, starts_gen)
             with torch.no_grad():
-                traj = simulate(real, filt, x0, config.dt, config.steps, t0=t0, goal=goal,
-                                stop_on_goal=goal is not None, check_start=False)
+                if isinstance(real, Plant):  # learn from what a robot measures: its noisy, delayed states
+                    traj = simulate_plant(real, filt, x0, config.dt, config.steps, t0=t0, goal=goal,
+                                          stop_on_goal=goal is not None, check_start=False).measured()
+                else:
+                    traj = simulate(real, filt, x0, config.dt, config.steps, t0=t0, goal=goal,
+                                    stop_on_goal=goal is not None, check_start=False)
             ids = buffer.new_trajectory_ids(n)
             for i, cbf in enumerate(cbfs):
                 targets = differentiate(traj.h[..., i].numpy(), traj.t.numpy(), traj.u.numpy(), traj.steps.numpy(),

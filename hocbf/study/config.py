@@ -24,8 +24,8 @@ from pydantic import ValidationError
 
 from ..errors import ConfigError
 from .annotations import annotation_name, field_types, fits
-from .schema import (BarrierSpec, EvaluationSpec, ExecutorSpec, GoalSpec, IntegrationSpec, PlotSpec, PluginSpec,
-                     SamplerSpec, SolverSpec, StudyFile, SweepSpec, SystemSpec)
+from .schema import (BarrierSpec, EvaluationSpec, ExecutorSpec, GoalSpec, IntegrationSpec, PlantSpec, PlotSpec,
+                     PluginSpec, SamplerSpec, SolverSpec, StudyFile, SweepSpec, SystemSpec)
 from .tables import config_error, located
 
 __all__ = ["BarrierSpec", "Cell", "EvaluationSpec", "ExecutorSpec", "GoalSpec", "IntegrationSpec", "PlotSpec",
@@ -92,6 +92,8 @@ class StudyConfig:
     executor: ExecutorSpec = field(default_factory=ExecutorSpec)
     #: modules that register plugins: names, or absolute paths of files (imported again in worker processes)
     imports: tuple[str, ...] = ()
+    #: the ``[plant]`` table (``None``: the model plant, as before plants existed)
+    plant: PlantSpec | None = None
     text: str | None = field(default=None, repr=False, compare=False)
 
     @property
@@ -232,7 +234,7 @@ def _parse(raw: dict[str, Any], source: str, text: str | None, note: str, import
     import_modules(file.study.imports, folder, source)
     train = _train(file.train, source, text)
     scenarios = tuple(Scenario(s.name, s.barriers) for s in file.sweep.scenarios) if file.sweep else ()
-    cells, axes = _cells(file.sweep, file.system, source, text)
+    cells, axes = _cells(file.sweep, file.system, source, text, file.plant)
     if file.max_cells is not None:
         cells = cells[:file.max_cells]
     executor = ExecutorSpec(**file.executor.model_dump()) if file.executor is not None else ExecutorSpec()
@@ -241,7 +243,7 @@ def _parse(raw: dict[str, Any], source: str, text: str | None, note: str, import
                        controller=file.controller, goal=file.goal, sampler=file.sampler,
                        integration=file.integration, solver=file.solver, train=train, evaluation=file.evaluation,
                        scenarios=scenarios, cells=cells, axes=axes, plot=file.plot, executor=executor,
-                       imports=tuple(found), text=text)
+                       imports=tuple(found), text=text, plant=file.plant)
 
 
 def _train(table: dict[str, Any], source: str, text: str | None) -> dict[str, Any]:
@@ -277,13 +279,27 @@ def _finite(value: Any) -> bool:
     return True
 
 
-def _cells(sweep: SweepSpec | None, system: SystemSpec, source: str,
-           text: str | None) -> tuple[tuple[Cell, ...], tuple[str, ...]]:
+#: the prefix of a sweep key that sets a ``[plant]`` field (``plant.noise_std``) or a plant parameter
+PLANT_PREFIX = "plant."
+
+
+def _cells(sweep: SweepSpec | None, system: SystemSpec, source: str, text: str | None,
+           plant: PlantSpec | None = None) -> tuple[tuple[Cell, ...], tuple[str, ...]]:
     if sweep is None:
         return (Cell(0, "nominal", {}),), ()
     known = _system_params(system, source, text)
+    model = plant is None or plant.name == "model"
 
     def check(path: list[str | int], key: str) -> None:
+        if key.startswith(PLANT_PREFIX):
+            if not key[len(PLANT_PREFIX):] or key[len(PLANT_PREFIX):] in ("name", "params"):
+                raise located(source, text, [*path, key], "sweeps a [plant] field: plant.noise_std, plant.delay, "
+                                                          "plant.lag, plant.bias, plant.process_std, plant.seed "
+                                                          "or plant.<a parameter of the plant>")
+            return
+        if not model:
+            raise located(source, text, [*path, key], f"changes the model's parameters, but [plant] name = "
+                                                      f"{plant.name!r} is not the model plant: sweep plant.{key}")
         if key not in known:
             raise located(source, text, [*path, key], f"is not a parameter of system {system.name!r} (its "
                                                       f"parameters: {', '.join(known)})")

@@ -18,12 +18,14 @@ import pandas as pd
 import torch
 
 from ..errors import ConfigError, HocbfError
+from ..plant import simulate_plant
 from ..simulate import Trajectory, simulate
 from . import folder, results
 from .config import Cell, StudyConfig, load_study
 from .executors import Executor, make_executor
 from .interrupt import graceful_stop
 from .methods import METHODS, Training
+from .plants import NO_MODEL, axis_default, is_bare_model
 from .progress import progress_bar
 from .scene import Scene, build_scene
 from .training import Trained, train, train_config
@@ -68,11 +70,13 @@ def evaluation_starts(scene: Scene) -> torch.Tensor:
 def rollout(scene: Scene, policy: Callable, x0: torch.Tensor) -> Trajectory:
     """All starts ``x0: (N, n)`` of one method in one batched simulation of the real system."""
     cfg = scene.config
+    bare = scene.plant is None or is_bare_model(scene.plant)  # as before plants: the fused fast path may run
     with torch.no_grad():
-        return simulate(scene.real, policy, x0, cfg.integration.dt, cfg.integration.steps, t0=cfg.integration.t0,
-                        barriers=scene.barriers, goal=scene.goal,
-                        stop_on_goal=cfg.integration.stop_on_goal and scene.goal is not None,
-                        tol=cfg.evaluation.tolerance, check_start=False)
+        return (simulate if bare else simulate_plant)(
+            scene.real if bare else scene.plant, policy, x0, cfg.integration.dt, cfg.integration.steps,
+            t0=cfg.integration.t0, barriers=scene.barriers, goal=scene.goal,
+            stop_on_goal=cfg.integration.stop_on_goal and scene.goal is not None,
+            tol=cfg.evaluation.tolerance, check_start=False)
 
 
 def summarize(scene: Scene, method: str, traj: Trajectory, trained: Trained | None, seconds: float) -> dict[str, Any]:
@@ -81,10 +85,9 @@ def summarize(scene: Scene, method: str, traj: Trajectory, trained: Trained | No
     min_h = traj.min_h.double()
     safe = min_h >= 0.0  # strict: any h < 0 is a collision
     tol = traj.safe_within(cfg.evaluation.tolerance)
-    nominal = scene.nominal.params
     row = _key_columns(cfg, cell, method)
     for axis in cfg.axes:
-        row[axis] = float(cell.params.get(axis, nominal[axis]))
+        row[axis] = float(cell.params.get(axis, scene.nominal.params.get(axis, axis_default(cfg, axis))))
     n = traj.batch
     row.update({
         "trajectories": n,
@@ -103,6 +106,19 @@ def summarize(scene: Scene, method: str, traj: Trajectory, trained: Trained | No
         "margin": float("nan") if trained is None else (trained.margin if method == "learned" else 0.0),
         "status": OK, "error": "",
     })
+    if cfg.plant is not None:  # plant studies only: the other tables stay as they were
+        lost = getattr(traj, "nonfinite", None)
+        row.update(nonfinite=int(lost.sum()) if lost is not None else 0, note="")
+    return row
+
+
+def no_model_row(scene: Scene, method: str) -> dict[str, Any]:
+    """The row of a method that cannot run on ``scene``'s plant (``oracle`` without a model): ``note`` says why."""
+    cfg, cell = scene.config, scene.cell
+    row = {**_key_columns(cfg, cell, method), **{a: float(cell.params.get(a, axis_default(cfg, a))) for a in cfg.axes},
+           **dict.fromkeys(MEASURES, float("nan")), "nonfinite": 0, "status": OK, "error": "",
+           "note": NO_MODEL.format(name=scene.plant.name)}
+    row["trajectories"] = 0
     return row
 
 
@@ -120,7 +136,7 @@ def failed_outcome(config: StudyConfig, cell: Cell, exc: BaseException) -> CellO
     frame = traceback.extract_tb(exc.__traceback__)[-1:] if exc.__traceback__ else []
     where = f" (at {Path(frame[0].filename).name}:{frame[0].lineno} in {frame[0].name})" if frame else ""
     error = f"{type(exc).__name__}: {exc}{where}"
-    rows = [{**_key_columns(config, cell, m), **{a: float(cell.params.get(a, config.system.params.get(a, float("nan")))) for a in config.axes},
+    rows = [{**_key_columns(config, cell, m), **{a: float(cell.params.get(a, axis_default(config, a))) for a in config.axes},
              **dict.fromkeys(MEASURES, float("nan")), "status": FAILED, "error": error}
             for m in config.evaluation.methods]
     return CellOutcome(cell, rows, {})
@@ -159,6 +175,10 @@ def run_cell(config: StudyConfig, cell: Cell, progress: bool = False) -> CellOut
         rows, arrays = [], {}
         for method in methods:
             bar.set_postfix_str(method.name)
+            if method.name == "oracle" and scene.plant is not None and scene.plant.model is None:
+                rows.append(no_model_row(scene, method.name))
+                bar.update()
+                continue
             t_res = trained.get(method.training) if method.training is not None else None
             policy = method.build(scene, t_res.residuals if t_res is not None else None)
             start = time.perf_counter()

@@ -12,12 +12,14 @@ from ..barrier import Barrier
 from ..chain import HOCBF
 from ..controller import Controller
 from ..errors import ConfigError, HocbfError
+from ..plant import Plant
 from ..goal import BoxGoal
 from ..qp import QPBackend
 from ..registry import lookup, make_barrier, make_controller, make_solver, make_system
 from ..safety_filter import SafetyFilter
 from ..system import System
 from .config import PLUGIN_HINT, Cell, StudyConfig, import_modules
+from .plants import build_plant, system_changes
 from .sampler import Sampler, make_sampler
 from .schema import BarrierSpec
 from .tables import at
@@ -38,6 +40,8 @@ class Scene:
     train_sampler: Sampler
     eval_sampler: Sampler
     solver: QPBackend
+    #: the cell's real plant (``[plant]``; absent: the model plant of ``real``)
+    plant: Plant | None = None
 
     @cached_property
     def nominal_filter(self) -> SafetyFilter:
@@ -77,7 +81,9 @@ def build_scene(config: StudyConfig, cell: Cell) -> Scene:
     """Build every object of ``cell``; a plugin's error names the file and the table it came from."""
     src = config.source
     nominal = build_system(config)
-    real = _guard(config, f"sweep (cell {cell.name!r})", lambda: nominal.with_params(**cell.params))
+    real = _guard(config, f"sweep (cell {cell.name!r})", lambda: nominal.with_params(**system_changes(cell)))
+    plant = _guard(config, "plant", lambda: build_plant(config, cell, nominal, real))
+    real = plant.model or real  # the model plant's [plant] params change the oracle's model too
     barriers = build_barriers(config, cell)
     starts = config.evaluation.starts + len(config.sampler.include)
     width = nominal.state_dim + nominal.control_dim + len(barriers) + 2  # x, u, h, t, flags per step
@@ -92,7 +98,8 @@ def build_scene(config: StudyConfig, cell: Cell) -> Scene:
     goal = _goal(config, nominal)
     train_sampler, eval_sampler = make_sampler(config.sampler, nominal.state_dim,
                                                None if config.goal is None else config.goal.center, src)
-    return Scene(config, cell, nominal, real, barriers, cbfs, controller, goal, train_sampler, eval_sampler, solver)
+    return Scene(config, cell, nominal, real, barriers, cbfs, controller, goal, train_sampler, eval_sampler, solver,
+                 plant)
 
 
 #: float64 copies of a rollout alive at once (the trajectory, RK4 stages, the float32 arrays saved)

@@ -302,6 +302,32 @@ class SweepSpec(Table):
         return self
 
 
+NonNegative = Annotated[Float, Field(ge=0)]
+#: the [plant] keys that wrap any plant (`hocbf.plant.wrap`); each is a sweep axis as ``plant.<key>``
+PLANT_WRAPPERS = ("noise_std", "delay", "lag", "bias", "process_std")
+
+
+class PlantSpec(Table):
+    """``[plant]``: the real plant the methods run on: a ``hocbf.plants`` plugin by ``name`` with ``params``, and
+    the wrappers any plant takes (measurement noise and delay, actuator lag, additive disturbance)."""
+
+    name: Str = Field("model", description='a hocbf.plants plugin; "model": the study\'s system with the sweep\'s '
+                                           "parameters, RK4")
+    params: dict[str, Any] = Field(default_factory=dict, description="keyword arguments of the plant")
+    seed: Index = Field(0, description="seeds the plant's noise (each reset repeats it)")
+    noise_std: NonNegative | tuple[NonNegative, ...] = Field(0.0, description="measurement noise std, one number "
+                                                                              "or one per state entry")
+    delay: Annotated[StrictInt, Field(ge=0)] = Field(0, description="measurement delay in steps")
+    lag: NonNegative = Field(0.0, description="first-order actuator time constant (0: none)")
+    bias: Float | tuple[Float, ...] = Field(0.0, description="constant additive disturbance on x' per entry")
+    process_std: NonNegative | tuple[NonNegative, ...] = Field(0.0, description="process noise std (per sqrt time)")
+
+    @model_validator(mode="after")
+    def _finite(self) -> PlantSpec:
+        finite_values(self.params, "params")
+        return self
+
+
 class PlotSpec(Table):
     """``[plot]``: axis limits, the times a moving obstacle is drawn at, starts in the h(t) plot."""
 
@@ -394,6 +420,7 @@ class StudyFile(Table):
     train: dict[str, Any] = Field(default_factory=dict, description="any field of hocbf.learning.TrainConfig "
                                                                     "(orders and margin: set per method)")
     evaluation: EvaluationSpec
+    plant: PlantSpec | None = Field(None, description="absent: the model plant (the sweep's system, RK4)")
     sweep: SweepSpec | None = Field(None, description="absent: one cell, the nominal system")
     plot: PlotSpec = Field(default_factory=PlotSpec)
     executor: ExecutorTable | None = None
@@ -414,7 +441,7 @@ class StudyFile(Table):
 TABLES: dict[str, type[Table]] = {
     "study": StudyTable, "system": SystemSpec, "barriers": BarrierSpec, "controller": PluginSpec,
     "goal": GoalSpec, "sampler": SamplerSpec, "integration": IntegrationSpec, "solver": SolverSpec,
-    "evaluation": EvaluationSpec, "sweep": SweepSpec, "sweep.cells": CellTable,
+    "evaluation": EvaluationSpec, "plant": PlantSpec, "sweep": SweepSpec, "sweep.cells": CellTable,
     "sweep.scenarios": ScenarioTable, "plot": PlotSpec, "executor": ExecutorTable, "quick": QuickTable,
 }
 ARRAYS = ("barriers", "sweep.scenarios")

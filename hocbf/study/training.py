@@ -12,6 +12,7 @@ from typing import Any
 from ..errors import ConfigError
 from ..residual import ResidualModel
 from .methods import Training
+from .plants import is_bare_model
 from .scene import Scene, refuse_huge
 
 
@@ -124,7 +125,8 @@ def train(scene: Scene, training: Training) -> Trained:
 
     cfg = train_config(scene, training)
     start = time.perf_counter()
-    result = train_residuals(scene.real, scene.nominal_filter, scene.train_sampler, cfg, goal=scene.goal,
+    real = scene.real if scene.plant is None or is_bare_model(scene.plant) else scene.plant
+    result = train_residuals(real, scene.nominal_filter, scene.train_sampler, cfg, goal=scene.goal,
                              t0=scene.config.integration.t0)
     seconds = float(getattr(result, "seconds", time.perf_counter() - start))
     return Trained(list(result.residuals), seconds, _mean_rmse(result.rmse), _mean(result.margins))

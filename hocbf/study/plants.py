@@ -1,0 +1,60 @@
+"""The ``[plant]`` table of a study made into one cell's `Plant` (sweep keys ``plant.<field>`` applied)."""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from ..errors import ConfigError
+from ..plant import ModelPlant, Plant, check_dims, wrap
+from ..registry import make_plant
+from ..system import System
+from .config import PLANT_PREFIX, Cell, StudyConfig
+from .schema import PLANT_WRAPPERS, PlantSpec
+
+#: why an ``oracle`` row has no numbers on a plant without a model
+NO_MODEL = "not run: plant {name!r} has no model (the oracle filter needs the real dynamics)"
+
+
+def system_changes(cell: Cell) -> dict[str, float]:
+    """The cell's changes of the model's parameters (the keys without ``plant.``)."""
+    return {k: v for k, v in cell.params.items() if not k.startswith(PLANT_PREFIX)}
+
+
+def plant_changes(cell: Cell) -> dict[str, Any]:
+    """The cell's changes of ``[plant]`` fields and parameters (``plant.noise_std`` → ``noise_std``)."""
+    return {k[len(PLANT_PREFIX):]: v for k, v in cell.params.items() if k.startswith(PLANT_PREFIX)}
+
+
+def axis_default(config: StudyConfig, axis: str) -> float:
+    """The value of sweep axis ``axis`` in a cell that does not set it (a model parameter or a [plant] field)."""
+    if not axis.startswith(PLANT_PREFIX):
+        return float(config.system.params.get(axis, math.nan))
+    spec, key = config.plant or PlantSpec(), axis[len(PLANT_PREFIX):]
+    value = getattr(spec, key, None) if key in (*PLANT_WRAPPERS, "seed") else spec.params.get(key)
+    return float(value) if isinstance(value, (int, float)) else math.nan
+
+
+def build_plant(config: StudyConfig, cell: Cell, nominal: System, real: System) -> Plant:
+    """The cell's plant: ``[plant]`` with the cell's ``plant.*`` values, wrapped, its dimensions checked."""
+    spec = config.plant or PlantSpec()
+    over = plant_changes(cell)
+    wrappers = {k: over.pop(k, getattr(spec, k)) for k in PLANT_WRAPPERS}
+    delay = wrappers["delay"]
+    if isinstance(delay, float):
+        if not delay.is_integer():
+            raise ConfigError(f"plant.delay must be a whole number of steps, got {delay!r}")
+        wrappers["delay"] = int(delay)
+    seed = over.pop("seed", spec.seed)
+    params = {**spec.params, **over}
+    if spec.name == "model":
+        base: Plant = ModelPlant(real.with_params(**params) if params else real, seed=int(seed))
+    else:
+        base = make_plant(spec.name, seed=int(seed), **params)
+    plant = wrap(base, **wrappers)
+    check_dims(plant, nominal)
+    return plant
+
+
+def is_bare_model(plant: Plant) -> bool:
+    """Whether ``plant`` is the model plant without wrappers (rolled out by `hocbf.simulate`, as before plants)."""
+    return type(plant) is ModelPlant
