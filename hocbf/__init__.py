@@ -18,7 +18,18 @@ from .system import System
 from . import fastpath as _fastpath  # noqa: E402,F401 - registers the "fast" accelerator (hocbf.compiled)
 from .plant import ModelPlant, Plant, simulate_plant  # noqa: E402
 
-register("plants", "model", ModelPlant)  # built in (also the entry point hocbf.plants/model)
+
+
+def _mujoco_unicycle(**kwargs):
+    """The ``mujoco-unicycle`` plant (imported when used; the entry point hocbf.plants names it too)."""
+    from hocbf_plugins.mujoco_unicycle import MujocoUnicycle
+
+    return MujocoUnicycle(**kwargs)
+
+
+# built in, like their entry points in pyproject.toml (so that a checkout not reinstalled finds them too)
+register("plants", "model", ModelPlant)
+register("plants", "mujoco-unicycle", _mujoco_unicycle)
 
 __version__ = "0.1.0"
 

@@ -30,3 +30,16 @@ def paper_starts(n: int, seed: int = 0, goal=(2.5, 2.5)) -> torch.Tensor:
     p = -2.5 + torch.rand(n, 2, generator=g, dtype=torch.float64)
     heading = torch.atan2(goal[1] - p[:, 1], goal[0] - p[:, 0]) + 0.1 * torch.randn(n, generator=g, dtype=torch.float64)
     return torch.cat([p, heading[:, None]], dim=1)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Studies whose plant needs MuJoCo (studies/mujoco-*.toml) are skipped where the mujoco extra is missing."""
+    import importlib.util
+
+    if importlib.util.find_spec("mujoco") is not None:
+        return
+    skip = pytest.mark.skip(reason='the study needs MuJoCo: pip install "hocbf[mujoco]"')
+    for item in items:
+        callspec = getattr(item, "callspec", None)
+        if callspec is not None and any("mujoco-" in str(getattr(v, "stem", "")) for v in callspec.params.values()):
+            item.add_marker(skip)

@@ -221,3 +221,18 @@ def test_study_plant_fields_are_checked_and_named():
         study(sweep={"grid": {"plant.noise_std": [-0.5]}}).check()
     with pytest.raises(ConfigError, match="plant.u"):
         study(plant={"name": "other"}, sweep={"cells": [{"u": 0.7}]})
+
+
+def test_train_fields_are_sweep_axes_with_string_values():
+    s = study(sweep={"grid": {"plant.noise_std": [0.01], "train.diff_method": ["central", "savgol"]}})
+    assert [c.name for c in s.cells] == ["plant.noise_std=0.01,train.diff_method=central",
+                                         "plant.noise_std=0.01,train.diff_method=savgol"]
+    from hocbf.study.methods import ALL_ORDERS
+    from hocbf.study.scene import build_scene
+    from hocbf.study.training import train_config
+    cfgs = [train_config(build_scene(s.config, cell), ALL_ORDERS) for cell in s.cells]
+    assert [c.diff_method for c in cfgs] == ["central", "savgol"]
+    with pytest.raises(ConfigError, match="train.orders"):
+        study(sweep={"cells": [{"train.orders": "top"}]})
+    with pytest.raises(ConfigError, match=r"sweep.cells\[0\].u: must be a number"):
+        study(sweep={"cells": [{"u": "fast"}]})

@@ -281,6 +281,13 @@ def _finite(value: Any) -> bool:
 
 #: the prefix of a sweep key that sets a ``[plant]`` field (``plant.noise_std``) or a plant parameter
 PLANT_PREFIX = "plant."
+#: the prefix of a sweep key that sets a ``[train]`` field (``train.diff_method``)
+TRAIN_PREFIX = "train."
+
+
+def value_text(value: float | str) -> str:
+    """A swept value as a cell's name shows it (``0.7``, ``savgol``)."""
+    return value if isinstance(value, str) else f"{value:g}"
 
 
 def _cells(sweep: SweepSpec | None, system: SystemSpec, source: str, text: str | None,
@@ -290,7 +297,16 @@ def _cells(sweep: SweepSpec | None, system: SystemSpec, source: str, text: str |
     known = _system_params(system, source, text)
     model = plant is None or plant.name == "model"
 
-    def check(path: list[str | int], key: str) -> None:
+    def check(path: list[str | int], key: str, values: Sequence[Any] = ()) -> None:
+        if key.startswith(TRAIN_PREFIX):
+            fields = train_fields()
+            field = key[len(TRAIN_PREFIX):]
+            if field in METHOD_TRAIN_KEYS or (fields is not None and field not in fields):
+                raise located(source, text, [*path, key], f"is not a [train] field that a cell may set (the fields "
+                                                          f"of hocbf.learning.TrainConfig but orders and margin)")
+            return
+        if any(isinstance(v, str) for v in values):
+            raise located(source, text, [*path, key], f"must be a number, got {next(v for v in values if isinstance(v, str))!r}")
         if key.startswith(PLANT_PREFIX):
             if not key[len(PLANT_PREFIX):] or key[len(PLANT_PREFIX):] in ("name", "params"):
                 raise located(source, text, [*path, key], "sweeps a [plant] field: plant.noise_std, plant.delay, "
@@ -308,11 +324,11 @@ def _cells(sweep: SweepSpec | None, system: SystemSpec, source: str, text: str |
     for i, cell in enumerate(sweep.cells or ()):
         params = dict(cell.model_extra or {})
         for key in params:
-            check(["sweep", "cells", i], key)
+            check(["sweep", "cells", i], key, [params[key]])
         changes.append((cell.name, params))
     if sweep.grid is not None:
         for key in sweep.grid:
-            check(["sweep", "grid"], key)
+            check(["sweep", "grid"], key, sweep.grid[key])
         for combo in itertools.product(*sweep.grid.values()):
             changes.append((None, dict(zip(sweep.grid, combo))))
     if not changes:
@@ -320,7 +336,7 @@ def _cells(sweep: SweepSpec | None, system: SystemSpec, source: str, text: str |
     cells, axes = [], []
     for scenario in sweep.scenarios or [None]:
         for name, params in changes:
-            base = name or (",".join(f"{k}={v:g}" for k, v in params.items()) or "nominal")
+            base = name or (",".join(f"{k}={value_text(v)}" for k, v in params.items()) or "nominal")
             full = f"{scenario.name}/{base}" if scenario is not None else base
             cells.append(Cell(len(cells), full, params, scenario.name if scenario else None))
             axes.extend(k for k in params if k not in axes)

@@ -8,7 +8,7 @@ from ..errors import ConfigError
 from ..plant import ModelPlant, Plant, check_dims, wrap
 from ..registry import make_plant
 from ..system import System
-from .config import PLANT_PREFIX, Cell, StudyConfig
+from .config import PLANT_PREFIX, TRAIN_PREFIX, Cell, StudyConfig
 from .schema import PLANT_WRAPPERS, PlantSpec
 
 #: why an ``oracle`` row has no numbers on a plant without a model
@@ -17,7 +17,12 @@ NO_MODEL = "not run: plant {name!r} has no model (the oracle filter needs the re
 
 def system_changes(cell: Cell) -> dict[str, float]:
     """The cell's changes of the model's parameters (the keys without ``plant.``)."""
-    return {k: v for k, v in cell.params.items() if not k.startswith(PLANT_PREFIX)}
+    return {k: v for k, v in cell.params.items() if not k.startswith((PLANT_PREFIX, TRAIN_PREFIX))}
+
+
+def train_changes(cell: Cell) -> dict[str, Any]:
+    """The cell's changes of ``[train]`` fields (``train.diff_method`` → ``diff_method``)."""
+    return {k[len(TRAIN_PREFIX):]: v for k, v in cell.params.items() if k.startswith(TRAIN_PREFIX)}
 
 
 def plant_changes(cell: Cell) -> dict[str, Any]:
@@ -25,8 +30,23 @@ def plant_changes(cell: Cell) -> dict[str, Any]:
     return {k[len(PLANT_PREFIX):]: v for k, v in cell.params.items() if k.startswith(PLANT_PREFIX)}
 
 
-def axis_default(config: StudyConfig, axis: str) -> float:
-    """The value of sweep axis ``axis`` in a cell that does not set it (a model parameter or a [plant] field)."""
+def axis_value(config: StudyConfig, cell: Cell, axis: str, nominal: dict[str, float] | None = None) -> float | str:
+    """The value of sweep axis ``axis`` in ``cell`` (its own, else the ``nominal`` system's or the study's)."""
+    value = cell.params.get(axis, (nominal or {}).get(axis, axis_default(config, axis)))
+    return value if isinstance(value, str) else float(value)
+
+
+def axis_default(config: StudyConfig, axis: str) -> float | str:
+    """The value of sweep axis ``axis`` in a cell that does not set it (a model parameter, a [plant] or [train]
+    field)."""
+    if axis.startswith(TRAIN_PREFIX):
+        key = axis[len(TRAIN_PREFIX):]
+        if key in config.train:
+            return config.train[key]
+        from .config import train_fields  # the TrainConfig default
+        from ..learning import TrainConfig
+        value = getattr(TrainConfig(), key, math.nan) if train_fields() is not None else math.nan
+        return value if isinstance(value, (str, int, float)) and value is not None else math.nan
     if not axis.startswith(PLANT_PREFIX):
         return float(config.system.params.get(axis, math.nan))
     spec, key = config.plant or PlantSpec(), axis[len(PLANT_PREFIX):]

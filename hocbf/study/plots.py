@@ -335,7 +335,8 @@ def plot_safe_rate(config: StudyConfig, table: pd.DataFrame, path: Path,
                         dx = (k - (len(methods) - 1) / 2) * 0.006 * span
                         ax.plot(rows[axis] + dx, rows[col], color=s["color"], ls=s["ls"], marker=s["marker"],
                                 ms=5, lw=1.5, mfc="white" if k % 2 else s["color"], label=method)
-                    ax.set_xlabel(f"real {axis} (nominal {build_system(config).params[axis]:g})")
+                    nominal = build_system(config).params.get(axis)  # a plant.* or train.* axis has none
+                    ax.set_xlabel(axis if nominal is None else f"real {axis} (nominal {nominal:g})")
                 else:
                     cells = list(dict.fromkeys(part["cell"]))
                     width = 0.8 / max(1, len(methods))

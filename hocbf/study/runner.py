@@ -25,7 +25,7 @@ from .config import Cell, StudyConfig, load_study
 from .executors import Executor, make_executor
 from .interrupt import graceful_stop
 from .methods import METHODS, Training
-from .plants import NO_MODEL, axis_default, is_bare_model
+from .plants import NO_MODEL, axis_value, is_bare_model
 from .progress import progress_bar
 from .scene import Scene, build_scene
 from .training import Trained, train, train_config
@@ -87,7 +87,7 @@ def summarize(scene: Scene, method: str, traj: Trajectory, trained: Trained | No
     tol = traj.safe_within(cfg.evaluation.tolerance)
     row = _key_columns(cfg, cell, method)
     for axis in cfg.axes:
-        row[axis] = float(cell.params.get(axis, scene.nominal.params.get(axis, axis_default(cfg, axis))))
+        row[axis] = axis_value(cfg, cell, axis, scene.nominal.params)
     n = traj.batch
     row.update({
         "trajectories": n,
@@ -115,7 +115,7 @@ def summarize(scene: Scene, method: str, traj: Trajectory, trained: Trained | No
 def no_model_row(scene: Scene, method: str) -> dict[str, Any]:
     """The row of a method that cannot run on ``scene``'s plant (``oracle`` without a model): ``note`` says why."""
     cfg, cell = scene.config, scene.cell
-    row = {**_key_columns(cfg, cell, method), **{a: float(cell.params.get(a, axis_default(cfg, a))) for a in cfg.axes},
+    row = {**_key_columns(cfg, cell, method), **{a: axis_value(cfg, cell, a) for a in cfg.axes},
            **dict.fromkeys(MEASURES, float("nan")), "nonfinite": 0, "status": OK, "error": "",
            "note": NO_MODEL.format(name=scene.plant.name)}
     row["trajectories"] = 0
@@ -136,7 +136,7 @@ def failed_outcome(config: StudyConfig, cell: Cell, exc: BaseException) -> CellO
     frame = traceback.extract_tb(exc.__traceback__)[-1:] if exc.__traceback__ else []
     where = f" (at {Path(frame[0].filename).name}:{frame[0].lineno} in {frame[0].name})" if frame else ""
     error = f"{type(exc).__name__}: {exc}{where}"
-    rows = [{**_key_columns(config, cell, m), **{a: float(cell.params.get(a, axis_default(config, a))) for a in config.axes},
+    rows = [{**_key_columns(config, cell, m), **{a: axis_value(config, cell, a) for a in config.axes},
              **dict.fromkeys(MEASURES, float("nan")), "status": FAILED, "error": error}
             for m in config.evaluation.methods]
     return CellOutcome(cell, rows, {})

@@ -267,7 +267,7 @@ class CellTable(Table):
     """One ``[sweep] cells`` entry: an optional ``name`` and the real system's changed parameters."""
 
     model_config = ConfigDict(extra="allow", frozen=True, allow_inf_nan=False)
-    __pydantic_extra__: dict[str, Float]
+    __pydantic_extra__: dict[str, Float | Str]
     name: Str | None = Field(None, description="the cell's name (default: its parameters)")
 
 
@@ -282,7 +282,8 @@ class SweepSpec(Table):
     """``[sweep]``: the real systems: ``cells`` or a ``grid`` of parameter values, times ``scenarios``."""
 
     cells: tuple[CellTable, ...] | None = Field(None, description="[{name, <param> = value}, ...]")
-    grid: dict[str, tuple[Float, ...]] | None = Field(None, description="<param> = [values]: every combination")
+    grid: dict[str, tuple[Float | Str, ...]] | None = Field(None, description="<param> = [values]: every "
+                                                                             "combination")
     scenarios: tuple[ScenarioTable, ...] = Field((), description="barrier sets, each crossed with the cells")
 
     @model_validator(mode="after")

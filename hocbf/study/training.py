@@ -12,7 +12,7 @@ from typing import Any
 from ..errors import ConfigError
 from ..residual import ResidualModel
 from .methods import Training
-from .plants import is_bare_model
+from .plants import is_bare_model, train_changes
 from .scene import Scene, refuse_huge
 
 
@@ -46,6 +46,7 @@ def train_config(scene: Scene, training: Training) -> Any:
         raise ConfigError(f"{config.source}: train.{unknown[0]}: unknown key; [train] takes the fields of "
                           f"hocbf.learning.TrainConfig: {', '.join(sorted(fields))}")
     settings.update(config.train)
+    settings.update(train_changes(scene.cell))  # a sweep's train.<field> of this cell
     settings.update(orders=training.orders, margin=training.margin)
     try:
         train_cfg = TrainConfig(**settings)
