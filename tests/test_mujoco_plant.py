@@ -61,8 +61,9 @@ def test_a_wrong_omega_to_wheel_map_fails_the_comparison(robot, monkeypatch, wro
     assert not (pos.max() < POS_TOL and head.max() < TURN_TOL), (pos, head)
 
 
-def test_an_unstable_world_is_marked_and_the_others_go_on(capfd):
+def test_an_unstable_world_is_marked_and_the_others_go_on(tmp_path, monkeypatch):
     pytest.importorskip("mujoco")
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warnings to MUJOCO_LOG.TXT here
     from hocbf_plugins.mujoco_unicycle import MujocoUnicycle
 
     plant = MujocoUnicycle(mass=1e-4, kv=1e4, torque=1e4, timestep=0.05)  # stiff enough to blow up when turning
