@@ -26,7 +26,8 @@ def test_quick_run(path, tmp_path, capsys):
     assert len(table) == len(config.cells) * len(config.evaluation.methods)
     assert set(table["method"]) == set(config.evaluation.methods)
     starts = config.evaluation.starts + len(config.sampler.include)
-    assert (table["trajectories"] == starts).all()
+    ran = table if "note" not in table else table[table["note"].fillna("") == ""]  # a note: not run (no model)
+    assert len(ran) >= len(table) - len(config.cells) and (ran["trajectories"] == starts).all()
     for method in config.evaluation.methods:
         assert method in printed
     assert "safe_rate" in printed and "residual_rmse" in printed
