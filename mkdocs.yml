@@ -36,6 +36,7 @@ nav:
   - Learning the remainder: learning.md
   - Study files: studies.md
   - Results: results.md
+  - Real plants: plants.md
   - Performance: performance.md
   - The fast path: fastpath.md
   - Scaling out: scaling.md
