@@ -37,6 +37,7 @@ nav:
   - Reinforcement learning: rl.md
   - Study files: studies.md
   - Results: results.md
+  - Real plants: plants.md
   - Performance: performance.md
   - The fast path: fastpath.md
   - Scaling out: scaling.md

@@ -24,8 +24,8 @@ from pydantic import ValidationError
 
 from ..errors import ConfigError
 from .annotations import annotation_name, field_types, fits
-from .schema import (BarrierSpec, EvaluationSpec, ExecutorSpec, GoalSpec, IntegrationSpec, PlotSpec, PluginSpec,
-                     SamplerSpec, SolverSpec, StudyFile, SweepSpec, SystemSpec)
+from .schema import (BarrierSpec, EvaluationSpec, ExecutorSpec, GoalSpec, IntegrationSpec, PlantSpec, PlotSpec,
+                     PluginSpec, SamplerSpec, SolverSpec, StudyFile, SweepSpec, SystemSpec)
 from .tables import config_error, located
 
 __all__ = ["BarrierSpec", "Cell", "EvaluationSpec", "ExecutorSpec", "GoalSpec", "IntegrationSpec", "PlotSpec",
@@ -92,6 +92,8 @@ class StudyConfig:
     executor: ExecutorSpec = field(default_factory=ExecutorSpec)
     #: modules that register plugins: names, or absolute paths of files (imported again in worker processes)
     imports: tuple[str, ...] = ()
+    #: the ``[plant]`` table (``None``: the model plant, as before plants existed)
+    plant: PlantSpec | None = None
     text: str | None = field(default=None, repr=False, compare=False)
 
     @property
@@ -232,7 +234,7 @@ def _parse(raw: dict[str, Any], source: str, text: str | None, note: str, import
     import_modules(file.study.imports, folder, source)
     train = _train(file.train, source, text)
     scenarios = tuple(Scenario(s.name, s.barriers) for s in file.sweep.scenarios) if file.sweep else ()
-    cells, axes = _cells(file.sweep, file.system, source, text)
+    cells, axes = _cells(file.sweep, file.system, source, text, file.plant)
     if file.max_cells is not None:
         cells = cells[:file.max_cells]
     executor = ExecutorSpec(**file.executor.model_dump()) if file.executor is not None else ExecutorSpec()
@@ -241,7 +243,7 @@ def _parse(raw: dict[str, Any], source: str, text: str | None, note: str, import
                        controller=file.controller, goal=file.goal, sampler=file.sampler,
                        integration=file.integration, solver=file.solver, train=train, evaluation=file.evaluation,
                        scenarios=scenarios, cells=cells, axes=axes, plot=file.plot, executor=executor,
-                       imports=tuple(found), text=text)
+                       imports=tuple(found), text=text, plant=file.plant)
 
 
 def _train(table: dict[str, Any], source: str, text: str | None) -> dict[str, Any]:
@@ -277,13 +279,43 @@ def _finite(value: Any) -> bool:
     return True
 
 
-def _cells(sweep: SweepSpec | None, system: SystemSpec, source: str,
-           text: str | None) -> tuple[tuple[Cell, ...], tuple[str, ...]]:
+#: the prefix of a sweep key that sets a ``[plant]`` field (``plant.noise_std``) or a plant parameter
+PLANT_PREFIX = "plant."
+#: the prefix of a sweep key that sets a ``[train]`` field (``train.diff_method``)
+TRAIN_PREFIX = "train."
+
+
+def value_text(value: float | str) -> str:
+    """A swept value as a cell's name shows it (``0.7``, ``savgol``)."""
+    return value if isinstance(value, str) else f"{value:g}"
+
+
+def _cells(sweep: SweepSpec | None, system: SystemSpec, source: str, text: str | None,
+           plant: PlantSpec | None = None) -> tuple[tuple[Cell, ...], tuple[str, ...]]:
     if sweep is None:
         return (Cell(0, "nominal", {}),), ()
     known = _system_params(system, source, text)
+    model = plant is None or plant.name == "model"
 
-    def check(path: list[str | int], key: str) -> None:
+    def check(path: list[str | int], key: str, values: Sequence[Any] = ()) -> None:
+        if key.startswith(TRAIN_PREFIX):
+            fields = train_fields()
+            field = key[len(TRAIN_PREFIX):]
+            if field in METHOD_TRAIN_KEYS or (fields is not None and field not in fields):
+                raise located(source, text, [*path, key], f"is not a [train] field that a cell may set (the fields "
+                                                          f"of hocbf.learning.TrainConfig but orders and margin)")
+            return
+        if any(isinstance(v, str) for v in values):
+            raise located(source, text, [*path, key], f"must be a number, got {next(v for v in values if isinstance(v, str))!r}")
+        if key.startswith(PLANT_PREFIX):
+            if not key[len(PLANT_PREFIX):] or key[len(PLANT_PREFIX):] in ("name", "params"):
+                raise located(source, text, [*path, key], "sweeps a [plant] field: plant.noise_std, plant.delay, "
+                                                          "plant.lag, plant.bias, plant.process_std, plant.seed "
+                                                          "or plant.<a parameter of the plant>")
+            return
+        if not model:
+            raise located(source, text, [*path, key], f"changes the model's parameters, but [plant] name = "
+                                                      f"{plant.name!r} is not the model plant: sweep plant.{key}")
         if key not in known:
             raise located(source, text, [*path, key], f"is not a parameter of system {system.name!r} (its "
                                                       f"parameters: {', '.join(known)})")
@@ -292,11 +324,11 @@ def _cells(sweep: SweepSpec | None, system: SystemSpec, source: str,
     for i, cell in enumerate(sweep.cells or ()):
         params = dict(cell.model_extra or {})
         for key in params:
-            check(["sweep", "cells", i], key)
+            check(["sweep", "cells", i], key, [params[key]])
         changes.append((cell.name, params))
     if sweep.grid is not None:
         for key in sweep.grid:
-            check(["sweep", "grid"], key)
+            check(["sweep", "grid"], key, sweep.grid[key])
         for combo in itertools.product(*sweep.grid.values()):
             changes.append((None, dict(zip(sweep.grid, combo))))
     if not changes:
@@ -304,7 +336,7 @@ def _cells(sweep: SweepSpec | None, system: SystemSpec, source: str,
     cells, axes = [], []
     for scenario in sweep.scenarios or [None]:
         for name, params in changes:
-            base = name or (",".join(f"{k}={v:g}" for k, v in params.items()) or "nominal")
+            base = name or (",".join(f"{k}={value_text(v)}" for k, v in params.items()) or "nominal")
             full = f"{scenario.name}/{base}" if scenario is not None else base
             cells.append(Cell(len(cells), full, params, scenario.name if scenario else None))
             axes.extend(k for k in params if k not in axes)

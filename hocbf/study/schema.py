@@ -271,7 +271,7 @@ class CellTable(Table):
     """One ``[sweep] cells`` entry: an optional ``name`` and the real system's changed parameters."""
 
     model_config = ConfigDict(extra="allow", frozen=True, allow_inf_nan=False)
-    __pydantic_extra__: dict[str, Float]
+    __pydantic_extra__: dict[str, Float | Str]
     name: Str | None = Field(None, description="the cell's name (default: its parameters)")
 
 
@@ -286,7 +286,8 @@ class SweepSpec(Table):
     """``[sweep]``: the real systems: ``cells`` or a ``grid`` of parameter values, times ``scenarios``."""
 
     cells: tuple[CellTable, ...] | None = Field(None, description="[{name, <param> = value}, ...]")
-    grid: dict[str, tuple[Float, ...]] | None = Field(None, description="<param> = [values]: every combination")
+    grid: dict[str, tuple[Float | Str, ...]] | None = Field(None, description="<param> = [values]: every "
+                                                                             "combination")
     scenarios: tuple[ScenarioTable, ...] = Field((), description="barrier sets, each crossed with the cells")
 
     @model_validator(mode="after")
@@ -303,6 +304,32 @@ class SweepSpec(Table):
                     raise ValueError(f"@grid.{key}: needs a value")
         if len({s.name for s in self.scenarios}) != len(self.scenarios):
             raise ValueError("@scenarios: two scenarios have the same name")
+        return self
+
+
+NonNegative = Annotated[Float, Field(ge=0)]
+#: the [plant] keys that wrap any plant (`hocbf.plant.wrap`); each is a sweep axis as ``plant.<key>``
+PLANT_WRAPPERS = ("noise_std", "delay", "lag", "bias", "process_std")
+
+
+class PlantSpec(Table):
+    """``[plant]``: the real plant the methods run on: a ``hocbf.plants`` plugin by ``name`` with ``params``, and
+    the wrappers any plant takes (measurement noise and delay, actuator lag, additive disturbance)."""
+
+    name: Str = Field("model", description='a hocbf.plants plugin; "model": the study\'s system with the sweep\'s '
+                                           "parameters, RK4")
+    params: dict[str, Any] = Field(default_factory=dict, description="keyword arguments of the plant")
+    seed: Index = Field(0, description="seeds the plant's noise (each reset repeats it)")
+    noise_std: NonNegative | tuple[NonNegative, ...] = Field(0.0, description="measurement noise std, one number "
+                                                                              "or one per state entry")
+    delay: Annotated[StrictInt, Field(ge=0)] = Field(0, description="measurement delay in steps")
+    lag: NonNegative = Field(0.0, description="first-order actuator time constant (0: none)")
+    bias: Float | tuple[Float, ...] = Field(0.0, description="constant additive disturbance on x' per entry")
+    process_std: NonNegative | tuple[NonNegative, ...] = Field(0.0, description="process noise std (per sqrt time)")
+
+    @model_validator(mode="after")
+    def _finite(self) -> PlantSpec:
+        finite_values(self.params, "params")
         return self
 
 
@@ -398,6 +425,7 @@ class StudyFile(Table):
     train: dict[str, Any] = Field(default_factory=dict, description="any field of hocbf.learning.TrainConfig "
                                                                     "(orders and margin: set per method)")
     evaluation: EvaluationSpec
+    plant: PlantSpec | None = Field(None, description="absent: the model plant (the sweep's system, RK4)")
     sweep: SweepSpec | None = Field(None, description="absent: one cell, the nominal system")
     plot: PlotSpec = Field(default_factory=PlotSpec)
     executor: ExecutorTable | None = None
@@ -418,7 +446,7 @@ class StudyFile(Table):
 TABLES: dict[str, type[Table]] = {
     "study": StudyTable, "system": SystemSpec, "barriers": BarrierSpec, "controller": PluginSpec,
     "goal": GoalSpec, "sampler": SamplerSpec, "integration": IntegrationSpec, "solver": SolverSpec,
-    "evaluation": EvaluationSpec, "sweep": SweepSpec, "sweep.cells": CellTable,
+    "evaluation": EvaluationSpec, "plant": PlantSpec, "sweep": SweepSpec, "sweep.cells": CellTable,
     "sweep.scenarios": ScenarioTable, "plot": PlotSpec, "executor": ExecutorTable, "quick": QuickTable,
 }
 ARRAYS = ("barriers", "sweep.scenarios")

@@ -12,6 +12,7 @@ from typing import Any
 from ..errors import ConfigError
 from ..residual import ResidualModel
 from .methods import Training
+from .plants import is_bare_model, train_changes
 from .scene import Scene, refuse_huge
 
 
@@ -49,6 +50,7 @@ def train_config(scene: Scene, training: Training) -> Any:
         raise ConfigError(f"{config.source}: train.{unknown[0]}: unknown key; [train] takes the fields of "
                           f"hocbf.learning.TrainConfig: {', '.join(sorted(fields))}")
     settings.update(config.train)
+    settings.update(train_changes(scene.cell))  # a sweep's train.<field> of this cell
     settings.update(orders=training.orders, margin=training.margin)
     try:
         train_cfg = TrainConfig(**settings)
@@ -128,7 +130,8 @@ def train(scene: Scene, training: Training) -> Trained:
 
     cfg = train_config(scene, training)
     start = time.perf_counter()
-    result = train_residuals(scene.real, scene.nominal_filter, scene.train_sampler, cfg, goal=scene.goal,
+    real = scene.real if scene.plant is None or is_bare_model(scene.plant) else scene.plant
+    result = train_residuals(real, scene.nominal_filter, scene.train_sampler, cfg, goal=scene.goal,
                              t0=scene.config.integration.t0)
     seconds = float(getattr(result, "seconds", time.perf_counter() - start))
     calibrations = [c for c in getattr(result, "coverage", []) if c]
