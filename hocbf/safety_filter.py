@@ -14,6 +14,7 @@ from .chain import HOCBF
 from .compiled import DEFAULT_ACCELERATOR, CompiledStep, FusedRollout, accelerator
 from .controller import Controller, as_controller
 from .errors import ConfigError, ShapeError
+from .params import RunTimeParams
 from .qp import QPBackend, QPProblem, QPResult
 from .residual import ResidualModel
 from .solver_choice import choose_solver, too_many_rows
@@ -110,6 +111,17 @@ class SafetyFilter:
     def with_residuals(self, residuals: Sequence[ResidualModel | None] | None) -> SafetyFilter:
         """The same filter with other residuals."""
         return SafetyFilter(self.system, self.cbfs, self.controller, self.solver, residuals, fast=self.fast)
+
+    # run-time parameters (`hocbf.params`) -----------------------------------------------------
+    def runtime_params(self) -> dict[str, Tensor]:
+        """The barriers' and controller's run-time parameters (``"moving-circle.center"``, ...) and their values."""
+        return RunTimeParams.of(self).values()
+
+    def update(self, values: dict[str, object] | None = None, /, **named: object) -> SafetyFilter:
+        """Set run-time parameters, e.g. ``update({"moving-circle.center": (x, y)})`` (or keyword arguments
+        where the key is a name); the next call uses them, generated code included, without retracing."""
+        RunTimeParams.of(self).set({**(values or {}), **named})
+        return self
 
     # the compiled step (through the `hocbf.compiled` seam) -------------------------------------
     def compiled(self) -> CompiledStep | None:

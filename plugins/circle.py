@@ -11,7 +11,12 @@ from ._position import as_position, as_vector
 
 
 class Circle(Barrier):
-    """Stay outside the disc (ball) of ``radius`` around ``center``; ``position`` picks the state entries."""
+    """Stay outside the disc (ball) of ``radius`` around ``center``; ``position`` picks the state entries.
+
+    ``center`` is a run-time parameter (``SafetyFilter.update({"circle.center": ...})``).
+    """
+
+    runtime_params = ("center",)
 
     def __init__(self, center: Sequence[float] = (0.0, 0.0), radius: float = 1.0,
                  position: Sequence[int] = (0, 1)) -> None:

@@ -28,7 +28,10 @@ def system_param(controller: str, system: System, name: str, made_for: str) -> f
 
 
 class HeadingController(Controller):
-    """``ω = (L/r)·k·wrap(atan2(gy − y, gx − x) − θ)`` from the (nominal) unicycle's ``r`` and ``L``."""
+    """``ω = (L/r)·k·wrap(atan2(gy − y, gx − x) − θ)`` from the (nominal) unicycle's ``r`` and ``L``;
+    ``goal`` is a run-time parameter (``SafetyFilter.update({"go-to-goal.goal": ...})``)."""
+
+    runtime_params = ("goal",)
 
     def __init__(self, system: System, goal: Sequence[float] = (2.5, 2.5), k: float = 0.5) -> None:
         self.goal = torch.as_tensor(goal, dtype=torch.float64)
@@ -42,7 +45,9 @@ class HeadingController(Controller):
 
 
 class PDController(Controller):
-    """``a = mass·(kp (goal − p) − kd v)`` for the double integrator."""
+    """``a = mass·(kp (goal − p) − kd v)`` for the double integrator; ``goal`` is a run-time parameter."""
+
+    runtime_params = ("goal",)
 
     def __init__(self, system: System, goal: Sequence[float] = (2.5, 2.5), kp: float = 0.5, kd: float = 1.0) -> None:
         self.goal = torch.as_tensor(goal, dtype=torch.float64)

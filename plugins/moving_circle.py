@@ -11,7 +11,13 @@ from ._position import as_position, as_vector
 
 
 class MovingCircle(Barrier):
-    """A time-varying barrier: the disc's ``center`` is where it is at ``t = 0``."""
+    """A time-varying barrier: the disc's ``center`` is where it is at ``t = 0``.
+
+    ``center`` and ``velocity`` are run-time parameters (``SafetyFilter.update({"moving-circle.center":
+    ...})``): a measured obstacle state changes them between calls without retracing.
+    """
+
+    runtime_params = ("center", "velocity")
 
     def __init__(self, center: Sequence[float] = (0.0, 0.0), velocity: Sequence[float] = (0.0, 0.0),
                  radius: float = 1.0, position: Sequence[int] = (0, 1)) -> None:

@@ -362,4 +362,5 @@ def test_kernel_cache_on_disk(unicycle, circle, tmp_path, monkeypatch):
 def test_python_kernel_source_is_readable(unicycle, circle):
     fast = compile_filter(heading_filter(unicycle, circle), backend="python")
     run = py_kernel(fast._compiled.spec, fast._compiled.step)
-    assert "_atan2" in run.source and "def kernel(x0, x1, x2, t0)" in run.source
+    # the circle's center and the goal are run-time parameters: the kernel reads them as p0..p3
+    assert "_atan2" in run.source and "def kernel(x0, x1, x2, t0, p0, p1, p2, p3)" in run.source

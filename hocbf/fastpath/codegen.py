@@ -12,7 +12,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-from . import qp
+from . import network, qp
 from .cbuild import build
 from .scalar import C_PRELUDE, PY_NAMESPACE, Scalar, emit_body
 from .trace import Traced
@@ -52,6 +52,16 @@ class StepSpec:
     ub: Sequence[float] | None
     qp: str | None  # "row" (q == 1), "scalar" (m == 1) or None
     rho: float
+    #: inputs read whole by every state (the run-time parameters ``p``), not one row per state
+    shared: tuple[str, ...] = ()
+    #: the residuals' networks computed in the kernel (`network.FusedNetwork`): ``r`` is then no input
+    networks: tuple = ()
+
+    @property
+    def arguments(self) -> list[str]:
+        """The kernel's input arrays, in order (``r`` is computed where networks are fused)."""
+        names = [name for name in self.inputs if not (name == "r" and self.networks)]
+        return names + (["w"] if self.networks else [])
 
     @property
     def slack_dim(self) -> int:
@@ -86,14 +96,23 @@ def c_source(spec: StepSpec, step: Traced, rk4: Traced | None = None) -> str:
     """The C source of ``int64_t hocbf_step(B, inputs..., out)``: it returns the first state whose
     constraint is not finite, else ``-1 −`` the number of infeasible QPs."""
     lay = spec.layout(rk4 is not None)
-    names = list(spec.inputs)
 
     def load(name: str, j: int) -> str:
         w = spec.inputs[name]
+        if name in spec.shared:
+            return f"{name}[{j}]"
         return f"{name}[i * {w} + {j}]" if w else f"{name}[i]"
 
+    columns = {}
+    for j, net in enumerate(spec.networks):
+        for c, (kind, v) in enumerate(net.dense.columns):
+            columns[net.offset + c] = f"O{j}[s * {c_network_width(net)} + {int(v)}]" if kind == "o" else repr(v)
+
+    def load_body(name: str, j: int) -> str:
+        return columns[j] if name == "r" and spec.networks else load(name, j)
+
     outs = [o for key in ("u_nom", "A", "b", "h") for o in step.outputs[key]]
-    lines, exprs = emit_body(step.program, outs, "c", load, "v")
+    lines, exprs = emit_body(step.program, outs, "c", load_body, "v")
     body = [*lines, f"double* o = out + i * {lay.width};"]
     body += [f"o[{k}] = {e};" for k, e in enumerate(exprs)]
     q, m = spec.q, spec.m
@@ -117,20 +136,48 @@ def c_source(spec: StepSpec, step: Traced, rk4: Traced | None = None) -> str:
         rk_lines, rk_exprs = emit_body(rk4.program, rk4.outputs["x_next"], "c", load_rk4, "w")
         body += ["{", *rk_lines, *(f"o[{lay.offset('x_next') + k}] = {e};" for k, e in enumerate(rk_exprs)), "}"]
     lb, ub = _box(spec)
-    params = ", ".join(f"const double* restrict {name}" for name in names)
+    params = ", ".join(f"const double* restrict {name}" for name in spec.arguments)
+    head, loop = [], ["    for (int64_t i = 0; i < B; ++i) {", *("        " + line for line in body), "    }"]
+    if spec.networks:
+        head, loop = _tiled(spec, load, body)
     return "\n".join([
-        C_PRELUDE, qp.C_SOURCE,
+        C_PRELUDE, qp.C_SOURCE, *head,
         f"int64_t hocbf_step(int64_t B, {params}, double* restrict out) {{",
         f"    static const double LB[{m}] = {{{', '.join(map(_c_float, lb))}}};",
         f"    static const double UB[{m}] = {{{', '.join(map(_c_float, ub))}}};",
         "    (void)LB; (void)UB;",
         "    int64_t bad = -1, infeasible = 0;",
-        "    for (int64_t i = 0; i < B; ++i) {",
-        *("        " + line for line in body),
-        "    }",
+        *loop,
         "    return bad >= 0 ? bad : -1 - infeasible;",
         "}",
     ])
+
+
+def c_network_width(net) -> int:
+    """The padded output width of a fused network."""
+    return network.padded(net.dense.widths[-1])
+
+
+def _tiled(spec: StepSpec, load: Callable[[str, int], str], body: list[str]) -> tuple[list[str], list[str]]:
+    """The networks' C and the loop over tiles of `network.TILE` states: features, layers, then ``body``."""
+    head = [network.C_SOURCE]
+    loop = [f"    for (int64_t i0 = 0; i0 < B; i0 += {network.TILE}) {{",
+            f"        const int64_t nt = B - i0 < {network.TILE} ? B - i0 : {network.TILE};"]
+    features, offset = [], 0
+    for j, net in enumerate(spec.networks):
+        source, k_in, n_out, offset = network.c_network(j, net.dense, offset)
+        head.append(source)
+        loop += [f"        double Z{j}[{network.TILE * k_in}] __attribute__((aligned(64))) = {{0}};",
+                 f"        double O{j}[{network.TILE * n_out}] __attribute__((aligned(64)));"]
+        lines, exprs = emit_body(net.features.program, net.features.outputs["z"], "c", load, f"z{j}_")
+        features += ["{", *lines, *(f"Z{j}[s * {k_in} + {c}] = {e};" for c, e in enumerate(exprs)), "}"]
+    loop += ["        for (int64_t s = 0; s < nt; ++s) {", "            const int64_t i = i0 + s;",
+             *("            " + line for line in features), "        }"]
+    loop.append("        const int64_t ns = (nt + 3) & ~(int64_t)3;  /* whole micro-kernel blocks of 4 states */")
+    loop += [f"        hocbf_net{j}(ns, Z{j}, O{j}, w);" for j in range(len(spec.networks))]
+    loop += ["        for (int64_t s = 0; s < nt; ++s) {", "            const int64_t i = i0 + s;",
+             *("            " + line for line in body), "        }", "    }"]
+    return head, loop
 
 
 CFunction = Callable[..., int]
@@ -140,7 +187,7 @@ def c_kernel(spec: StepSpec, step: Traced, rk4: Traced | None = None) -> CFuncti
     """The compiled ``hocbf_step`` (``(B, *input pointers, out pointer) → code``, see `c_source`)."""
     lib = build(c_source(spec, step, rk4))
     fn = lib.hocbf_step
-    fn.argtypes = [ctypes.c_int64] + [ctypes.c_void_p] * (len(spec.inputs) + 1)
+    fn.argtypes = [ctypes.c_int64] + [ctypes.c_void_p] * (len(spec.arguments) + 1)
     fn.restype = ctypes.c_int64
     fn._hocbf_lib = lib  # keep the library alive with the function
     return fn

@@ -23,7 +23,8 @@ from ..safety_filter import FilterResult
 from ..system import System
 from .cbuild import BuildError, compiler
 from .fallback import FastPathWarning
-from .plan import EXACT_SOLVERS, Backend, Kernel, QPMode, build_kernel, fused_qp
+from .network import versions
+from .plan import EXACT_SOLVERS, Backend, Kernel, QPMode, baked_values, build_kernel, fused_qp
 from .result import FusedResult, raise_if_infeasible
 from .rollout import FusedStep, fused_step
 from .scalar import TraceError
@@ -67,6 +68,8 @@ class FastFilter:
         self._kernels: dict[bool, Kernel] = {}
         self._failed: dict[bool, tuple[tuple, str]] = {}
         self._rollouts: dict[tuple, Any] = {}
+        #: how many times the step was traced (a run-time parameter change does not trace)
+        self.traces = 0
         if not lazy and source.controller is not None:
             self._ensure()
 
@@ -117,14 +120,16 @@ class FastFilter:
         src, system = self.source, self.source.system
         return (id(system), type(system), tuple(system._params.items()), system.control_bounds, tuple(map(id, src.cbfs)),
                 tuple(tuple(c.c) for c in src.cbfs), id(src.controller), tuple(map(id, src.residuals)),
-                id(src.solver), getattr(src.solver, "policy", None), getattr(src.solver, "slack_weight", None))
+                id(src.solver), getattr(src.solver, "policy", None), getattr(src.solver, "slack_weight", None),
+                tuple(versions(res) for res in src.residuals if res is not None))
 
     # set-up ------------------------------------------------------------------------------------
     def _ensure(self, given: bool = False) -> Kernel | None:
         """The kernel (``given``: ``k`` as an input) for the components as they are now, or ``None``."""
         stamp = self._stamp()
         kernel = self._kernels.get(given)
-        if kernel is not None and kernel.stamp == stamp:
+        if kernel is not None and kernel.stamp == stamp and (kernel.baked is None or
+                                                              kernel.baked == baked_values(kernel.params)):
             return kernel
         failed = self._failed.get(given)
         if failed is not None and failed[0] == stamp:
@@ -138,8 +143,9 @@ class FastFilter:
         except (TraceError, BuildError) as exc:
             return self._fall_back(given, stamp, str(exc))
         kernel.setup_s = time.perf_counter() - start
+        self.traces += 1
         if self.validate:
-            problem = disagreement(self.source, kernel, self._execute, self._remainders)
+            problem = disagreement(self.source, kernel, self._execute, self._extra_inputs)
             if problem:
                 return self._fall_back(given, stamp, problem)
         self._kernels[given] = kernel
@@ -258,15 +264,21 @@ class FastFilter:
         return FilterResult(result.u, u_nom, result.status, A, b, h, result.slack)
 
     def _extra_inputs(self, kernel: Kernel, x: Tensor, t: Tensor, u_nominal: Tensor | None = None) -> list[Tensor]:
-        """The inputs after ``x, t``: the packed remainders ``r`` and the nominal ``k`` (given, or torch's)."""
+        """The inputs after ``x, t`` in the kernel's order: the packed remainders ``r``, the nominal ``k``
+        (given, or torch's) and the run-time parameters ``p: (P,)``."""
         extra = []
-        if kernel.residual:
-            extra.append(self._remainders(x, t))
-        if kernel.torch_controller:
-            if u_nominal is None:
-                with torch.no_grad():
-                    u_nominal = self.source.nominal(x, t)
-            extra.append(u_nominal.to(torch.float64).contiguous())
+        for name in kernel.spec.arguments[2:]:
+            if name == "r":
+                extra.append(self._remainders(x, t))
+            elif name == "k":
+                if u_nominal is None:
+                    with torch.no_grad():
+                        u_nominal = self.source.nominal(x, t)
+                extra.append(u_nominal.to(torch.float64).contiguous())
+            elif name == "p":
+                extra.append(kernel.params.vector())
+            elif name == "w":
+                extra.append(kernel.weights)
         return extra
 
     def _run_python(self, kernel: Kernel, x: Tensor, t: Tensor, extra: list[Tensor]) -> Tensor | None:
@@ -277,7 +289,7 @@ class FastFilter:
         lo, hi = kernel.offsets["A"], kernel.offsets["h"]
         try:
             for i in range(len(xs)):
-                args = [*xs[i], ts[i], *(v for e in es for v in e[i])]
+                args = [*xs[i], ts[i], *(v for e, ten in zip(es, extra) for v in (e[i] if ten.dim() == 2 else e))]
                 flat = [v for f in kernel.py(*args) for v in f]  # type: ignore[misc]
                 if not all(math.isfinite(v) for v in flat[lo:hi]):
                     return None
@@ -299,6 +311,11 @@ class FastFilter:
                     f"({src.solver_reason})")
         rows = f"rows: generated {'C' if kernel.c is not None else 'Python (one state at a time)'}"
         nominal = "nominal input k given or run in torch" if kernel.torch_controller else "controller traced"
+        if kernel.residual:
+            nominal += f", {kernel.networks}"
+        if kernel.params is not None:
+            nominal += (", run-time parameters " + ", ".join(kernel.params.keys()) +
+                        (" read at each call" if kernel.baked is None else " as constants (retraced on change)"))
         if kernel.spec.qp is not None:
             qp = f"QP: fused in generated code ({fused_qp(src, self.qp_mode)[1]})"
         else:

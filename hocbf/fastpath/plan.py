@@ -9,11 +9,16 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
+from torch import Tensor
+
+from ..chain import sample_states
 from ..errors import ConfigError, ShapeError
+from ..params import RunTimeParams
+from . import network
 from . import qp as fused
 from .codegen import CFunction, StepSpec, c_kernel, py_kernel
 from .scalar import TraceError
-from .step import step_function
+from .step import exact_arity, step_function
 from .trace import Traced, trace
 
 if TYPE_CHECKING:
@@ -36,6 +41,13 @@ class Kernel:
     c: CFunction | None
     py: Callable[..., tuple[list[float], ...]] | None
     setup_s: float
+    #: the run-time parameters (read from the input ``p`` when it is one, else ``baked`` in as constants)
+    params: RunTimeParams | None = None
+    baked: tuple[float, ...] | None = None
+    #: where a learned residual's network runs, and why
+    networks: str = "no learned residual"
+    #: the fused networks' layers (`network.packed_weights`), the kernel's input ``w``
+    weights: Tensor | None = None
 
     def __post_init__(self) -> None:
         layout = self.spec.layout(False)
@@ -77,23 +89,81 @@ def build_kernel(source: SafetyFilter, stamp: tuple, qp_mode: QPMode, backend: B
     """Trace, emit and build the step; ``given``: the nominal input ``k`` is an input of the kernel.
 
     A controller that cannot be traced (random exploration noise, a network) runs in torch and
-    its ``u`` enters as the input ``k`` too; the rest is still traced.
+    its ``u`` enters as the input ``k`` too; the rest is still traced. The run-time parameters
+    (`hocbf.params`) enter as the shared input ``p``; where they cannot be traced as inputs (a
+    Python branch on one), they are traced as constants and a change of them retraces.
     """
     spec = make_spec(source, qp_mode)
-    outputs = ["u_nom", "A", "b", "h"]
-    m = spec.m
+    params = RunTimeParams.of(source)
     step = None
-    if not given:
+    for symbolic in ((True, False) if params else (False,)):
+        inputs = dict(spec.inputs, **({"p": params.size} if symbolic else {}))
         try:
-            step = trace(step_function(source, traced_controller=True), spec.inputs, outputs)
+            step, spec.inputs = _trace_step(source, inputs, params if symbolic else None, given)
+            break
         except TraceError:
-            step = None
-    if step is None:
-        spec.inputs["k"] = m
-        step = trace(step_function(source, traced_controller=False), spec.inputs, outputs)
+            if not symbolic:
+                raise
+    m = spec.m
     if step.shapes["u_nom"] != (m,):
         raise ShapeError(f"controller {source.controller.name} returned {(1, *step.shapes['u_nom'])}, "
                          f"expected {(1, m)}")
+    spec.shared = ("p",) if "p" in spec.inputs else ()
+    why = "no learned residual"
+    if backend == "c" and "r" in spec.inputs:
+        spec.networks, why = fused_networks(source, spec, params if "p" in spec.inputs else None)
     c_fn = c_kernel(spec, step) if backend == "c" else None
     py_fn = py_kernel(spec, step) if backend == "python" else None
-    return Kernel(stamp, spec, step, c_fn, py_fn, 0.0)
+    symbolic = "p" in spec.inputs
+    weights = network.packed_weights([net.dense for net in spec.networks]) if spec.networks else None
+    return Kernel(stamp, spec, step, c_fn, py_fn, 0.0, params if params else None,
+                  None if symbolic or not params else baked_values(params), why, weights)
+
+
+def fused_networks(source: SafetyFilter, spec: StepSpec, params: RunTimeParams | None) -> tuple[tuple, str]:
+    """The residuals' networks for the kernel to compute (all or none), and what was decided and why."""
+    nets, offset = [], 0
+    x, t = sample_states(source.system, n=16, seed=7)
+    for cbf, res in zip(source.cbfs, source.residuals):
+        if res is None:
+            continue
+        rd = cbf.relative_degree
+        dense = network.dense_network(res, rd, spec.m)
+        if isinstance(dense, str):
+            return (), f"learned residual in torch ({dense})"
+        problem = network.agrees(res, network.DenseResidual(dense, rd, spec.m), x, t)
+        if problem:
+            return (), f"learned residual in torch ({problem})"
+        inputs = {"x": spec.n, "t": 0, **({"p": params.size} if params is not None else {})}
+
+        def features(x: Tensor, t: Tensor, p: Tensor | None = None, _fn=dense.features) -> tuple[Tensor]:
+            if p is None:
+                return (_fn(x, t),)
+            with params.substituted(p[0]):
+                return (_fn(x, t),)
+
+        try:
+            traced = trace(exact_arity(features, len(inputs)), inputs, ["z"])
+        except TraceError as exc:
+            return (), f"learned residual in torch (its features do not trace: {exc})"
+        nets.append(network.FusedNetwork(dense, traced, offset))
+        offset += rd + spec.m + 1
+    return tuple(nets), "learned residual's network fused into the kernel (float64)"
+
+
+def _trace_step(source: SafetyFilter, inputs: dict[str, int], params: RunTimeParams | None,
+                given: bool) -> tuple[Traced, dict[str, int]]:
+    """The traced step and its inputs: the controller traced in, else its ``u`` as the input ``k``."""
+    outputs = ["u_nom", "A", "b", "h"]
+    if not given:
+        try:
+            return trace(step_function(source, list(inputs), params), inputs, outputs), inputs
+        except TraceError:
+            pass
+    inputs = {**inputs, "k": source.system.control_dim}
+    return trace(step_function(source, list(inputs), params), inputs, outputs), inputs
+
+
+def baked_values(params: RunTimeParams) -> tuple[float, ...]:
+    """The run-time parameters' values, for a kernel that has them as constants."""
+    return tuple(params.vector().tolist())

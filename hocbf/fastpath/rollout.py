@@ -3,7 +3,8 @@
 `simulate_fused` is `hocbf.simulate` for a filter with a fused step, with the same semantics
 (zero-order hold, goal freezing, per-state counters, the same errors); only the nominal
 controller, jets, chains, QP and RK4 run as one generated loop over states, and the per-step
-bookkeeping as two more C calls. The goal test and a learned residual stay in torch.
+bookkeeping as two more C calls. The goal test stays in torch, and a learned residual whose network
+is not fused (`network`).
 """
 from __future__ import annotations
 
@@ -59,7 +60,7 @@ class FusedStep:
     @property
     def extra(self) -> bool:
         """Whether torch computes inputs per step (a residual, an untraceable controller)."""
-        return len(self.spec.inputs) > 2
+        return len(self.spec.arguments) > 2
 
 
 def fused_step(fast: FastFilter, system: System, dt: float) -> FusedStep | None:

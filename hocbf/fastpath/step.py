@@ -1,23 +1,32 @@
 """The filter step that the fast path traces: `SafetyFilter.filter`'s arithmetic, without its checks."""
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor
 
 if TYPE_CHECKING:
+    from ..params import RunTimeParams
     from ..safety_filter import SafetyFilter
 
 
-def step_function(source: SafetyFilter, traced_controller: bool) -> Callable[..., tuple[Tensor, ...]]:
-    """``(x, t[, r][, k]) → (u_nom, A, b, h)`` exactly as `SafetyFilter.filter` computes them;
-    ``k`` (the controller's ``u``) is an input unless ``traced_controller``."""
+def step_function(source: SafetyFilter, inputs: Sequence[str],
+                  params: RunTimeParams | None = None) -> Callable[..., tuple[Tensor, ...]]:
+    """``(x, t[, r][, k][, p]) → (u_nom, A, b, h)`` (the arguments named by ``inputs``) exactly as
+    `SafetyFilter.filter` computes them; ``k`` (the controller's ``u``) is an input when named, and
+    ``p: (1, P)`` holds the run-time ``params`` (read in place of their attributes)."""
     cbfs, residuals, controller, m = list(source.cbfs), list(source.residuals), source.controller, \
         source.system.control_dim
 
-    def step(x: Tensor, t: Tensor, r: Tensor | None, k: Tensor | None) -> tuple[Tensor, ...]:
+    def step(x: Tensor, t: Tensor, r: Tensor | None, k: Tensor | None, p: Tensor | None) -> tuple[Tensor, ...]:
+        if p is None or params is None:
+            return rows(x, t, r, k)
+        with params.substituted(p[0]):
+            return rows(x, t, r, k)
+
+    def rows(x: Tensor, t: Tensor, r: Tensor | None, k: Tensor | None) -> tuple[Tensor, ...]:
         rows_a, rows_b, values, off = [], [], [], 0
         for cbf, res in zip(cbfs, residuals):
             jet = cbf.jet(x, t)
@@ -32,7 +41,17 @@ def step_function(source: SafetyFilter, traced_controller: bool) -> Callable[...
         u = controller(x, t) if k is None else k
         return u, torch.stack(rows_a, 1), torch.stack(rows_b, 1), torch.stack(values, 1)
 
-    # make_fx needs the exact arity
-    if any(res is not None for res in residuals):
-        return (lambda x, t, r: step(x, t, r, None)) if traced_controller else (lambda x, t, r, k: step(x, t, r, k))
-    return (lambda x, t: step(x, t, None, None)) if traced_controller else (lambda x, t, k: step(x, t, None, k))
+    names = list(inputs)
+
+    def call(*args: Tensor) -> tuple[Tensor, ...]:
+        given = dict(zip(names, args))
+        return step(given["x"], given["t"], given.get("r"), given.get("k"), given.get("p"))
+
+    return exact_arity(call, len(names))
+
+
+def exact_arity(fn: Callable[..., tuple[Tensor, ...]], n: int) -> Callable[..., tuple[Tensor, ...]]:
+    """``fn`` as a function of exactly ``n`` positional arguments (``make_fx`` needs the arity)."""
+    fns = {2: lambda a, b: fn(a, b), 3: lambda a, b, c: fn(a, b, c), 4: lambda a, b, c, d: fn(a, b, c, d),
+           5: lambda a, b, c, d, e: fn(a, b, c, d, e)}
+    return fns[n]

@@ -9,6 +9,7 @@ from torch import Tensor
 
 from ..chain import sample_states
 from ..qp import QPProblem
+from .network import DenseResidual
 from .plan import EXACT_SOLVERS, Kernel
 
 if TYPE_CHECKING:
@@ -23,7 +24,7 @@ Execute = Callable[[Kernel, Tensor, Tensor, list[Tensor]], "Tensor | None"]
 
 
 def disagreement(source: SafetyFilter, kernel: Kernel, execute: Execute,
-                 remainders: Callable[[Tensor, Tensor], Tensor | None]) -> str | None:
+                 extras: Callable[[Kernel, Tensor, Tensor, Tensor], list[Tensor]]) -> str | None:
     """Why ``kernel`` disagrees with ``source``'s autodiff filter on sample states (``None``: it agrees).
 
     Each output (``u_nominal, a, b, h`` and the fused ``u``) must match to `VALIDATION_TOL`
@@ -33,16 +34,19 @@ def disagreement(source: SafetyFilter, kernel: Kernel, execute: Execute,
     """
     spec = kernel.spec
     x, t = sample_states(source.system, n=SAMPLES, seed=7)
+    reference = source
+    if spec.networks:  # the fused networks' float64 torch form (`network.agrees` compared it with the models)
+        dense = iter(spec.networks)
+        reference = source.with_residuals([None if res is None else DenseResidual(next(dense).dense, c.relative_degree,
+                                                                                  spec.m)
+                                           for c, res in zip(source.cbfs, source.residuals)])
     try:
         with torch.no_grad():
-            A, b, h = source._constraints_autodiff(x, t)
+            A, b, h = reference._constraints_autodiff(x, t)
     except Exception:  # noqa: BLE001 - states where the model itself fails say nothing of the trace
         return None
-    extra = [remainders(x, t)] if kernel.residual else []
-    if kernel.torch_controller:
-        k = torch.zeros(len(x), spec.m, dtype=torch.float64)
-        extra.append(k)
-    got = execute(kernel, x, t, extra)
+    k = torch.zeros(len(x), spec.m, dtype=torch.float64)
+    got = execute(kernel, x, t, extras(kernel, x, t, k))
     if got is None:
         return None
     off, q, m = kernel.offsets, spec.q, spec.m

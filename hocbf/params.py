@@ -1,0 +1,146 @@
+"""Run-time parameters: tensor attributes of a filter's barriers and controller that change between calls.
+
+A barrier or controller declares them by name in its ``runtime_params`` class attribute (e.g. a
+moving obstacle's ``("center", "velocity")``, a go-to-goal controller's ``("goal",)``); each is a
+float tensor attribute of a fixed shape. The filter knows them as ``"<owner>.<attribute>"``, the owner
+being the barrier's or controller's name (``"moving-circle.center"``, ``"go-to-goal.goal"``; a second
+barrier of the same name is ``"moving-circle#2"``). `SafetyFilter.update` sets them; the autodiff
+filter reads the attributes at each call, and the generated code reads them from one input vector
+``p: (P,)`` packed here at each call, so a change never retraces.
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from .errors import ConfigError, ShapeError
+
+
+@dataclass(frozen=True)
+class Param:
+    """One run-time parameter: ``owner.attr`` of ``shape``, at ``offset`` in the packed vector."""
+
+    key: str
+    owner: Any
+    attr: str
+    shape: tuple[int, ...]
+    offset: int
+
+    @property
+    def size(self) -> int:
+        return math.prod(self.shape)
+
+
+def declared(owner: Any) -> tuple[str, ...]:
+    """The names in ``owner.runtime_params`` (none when it declares none)."""
+    names = getattr(owner, "runtime_params", ())
+    if isinstance(names, str):
+        raise ConfigError(f"{type(owner).__name__}.runtime_params must be a tuple of attribute names, got {names!r}")
+    return tuple(names)
+
+
+class RunTimeParams:
+    """The run-time parameters of ``owners`` (``(name, object)`` pairs: barriers, then the controller)."""
+
+    def __init__(self, owners: Sequence[tuple[str, Any]]) -> None:
+        self.params: dict[str, Param] = {}
+        seen: set[int] = set()
+        counts: dict[str, int] = {}
+        offset = 0
+        for name, owner in owners:
+            if owner is None or id(owner) in seen or not declared(owner):
+                continue
+            seen.add(id(owner))
+            counts[name] = counts.get(name, 0) + 1
+            label = name if counts[name] == 1 else f"{name}#{counts[name]}"
+            for attr in declared(owner):
+                value = _current(owner, attr, f"{label}.{attr}")
+                param = Param(f"{label}.{attr}", owner, attr, tuple(value.shape), offset)
+                self.params[param.key] = param
+                offset += param.size
+        self.size = offset
+        self._packed: tuple[tuple, Tensor] | None = None
+
+    @classmethod
+    def of(cls, source: Any) -> RunTimeParams:
+        """The run-time parameters of a `SafetyFilter`'s barriers and controller."""
+        owners = [(cbf.barrier.name, cbf.barrier) for cbf in source.cbfs]
+        if source.controller is not None:
+            owners.append((source.controller.name, source.controller))
+        return cls(owners)
+
+    def __bool__(self) -> bool:
+        return self.size > 0
+
+    def keys(self) -> list[str]:
+        return list(self.params)
+
+    def values(self) -> dict[str, Tensor]:
+        """The current values (copies), by key."""
+        return {key: _current(p.owner, p.attr, key).clone() for key, p in self.params.items()}
+
+    def set(self, changes: Mapping[str, Any]) -> None:
+        """Set ``changes[key]`` (array-likes of each parameter's shape) on the owners; all or none."""
+        unknown = sorted(set(changes) - set(self.params))
+        if unknown:
+            valid = ", ".join(repr(k) for k in self.params) or "none (no barrier or controller declares runtime_params)"
+            raise ConfigError(f"unknown run-time parameter(s) {unknown}; this filter's are: {valid}")
+        new = {}
+        for key, value in changes.items():
+            p = self.params[key]
+            try:
+                v = torch.as_tensor(value, dtype=torch.float64)
+            except (TypeError, ValueError, RuntimeError):
+                raise ConfigError(f"run-time parameter {key!r} must be numbers of shape {p.shape}, got {value!r}") from None
+            if tuple(v.shape) != p.shape and not (v.numel() == p.size and v.dim() <= 1):
+                raise ShapeError(f"run-time parameter {key!r} has shape {p.shape}, got {tuple(v.shape)}")
+            if not bool(torch.isfinite(v).all()):
+                raise ConfigError(f"run-time parameter {key!r} must be finite, got {v.tolist()}")
+            new[key] = v.reshape(p.shape).clone()
+        for key, v in new.items():
+            setattr(self.params[key].owner, self.params[key].attr, v)
+
+    def vector(self) -> Tensor:
+        """The current values packed in key order: ``(P,)`` float64 (rebuilt only after a change)."""
+        current = [getattr(p.owner, p.attr, None) for p in self.params.values()]
+        stamp = tuple((id(v), getattr(v, "_version", None)) for v in current)
+        if self._packed is not None and self._packed[0] == stamp:
+            return self._packed[1]
+        parts = []
+        for (key, p), v in zip(self.params.items(), current):
+            v = _current(p.owner, p.attr, key)
+            if tuple(v.shape) != p.shape:
+                raise ShapeError(f"run-time parameter {key!r} changed shape from {p.shape} to {tuple(v.shape)}: "
+                                 "set it with SafetyFilter.update (same shape), or rebuild the filter")
+            parts.append(v.detach().to(torch.float64).reshape(-1))
+        packed = torch.cat(parts).contiguous() if parts else torch.zeros(0, dtype=torch.float64)
+        self._packed = (stamp, packed)  # holds the tensors, so their ids stay theirs
+        self._held = current
+        return packed
+
+    @contextmanager
+    def substituted(self, p: Tensor) -> Iterator[None]:
+        """Within: each owner's attribute is its slice of ``p: (P,)`` (the trace reads them as inputs)."""
+        saved = [(q.owner, q.attr, getattr(q.owner, q.attr)) for q in self.params.values()]
+        try:
+            for q in self.params.values():
+                setattr(q.owner, q.attr, p[q.offset:q.offset + q.size].reshape(q.shape))
+            yield
+        finally:
+            for owner, attr, value in saved:
+                setattr(owner, attr, value)
+
+
+def _current(owner: Any, attr: str, key: str) -> Tensor:
+    """``owner.attr`` as a float tensor, or a `ConfigError` naming ``key``."""
+    value = getattr(owner, attr, None)
+    if not isinstance(value, Tensor) or not value.is_floating_point():
+        raise ConfigError(f"run-time parameter {key!r}: {type(owner).__name__}.{attr} must be a float tensor "
+                          f"(it is listed in runtime_params), got {type(value).__name__}")
+    return value
