@@ -65,7 +65,7 @@ class RunTimeParams:
                 self.params[param.key] = param
                 offset += param.size
         self.size = offset
-        self._packed: tuple[tuple, Tensor] | None = None
+        self._packed: tuple[list, Tensor] | None = None
 
     @classmethod
     def of(cls, source: Any) -> RunTimeParams:
@@ -108,20 +108,22 @@ class RunTimeParams:
 
     def vector(self) -> Tensor:
         """The current values packed in key order: ``(P,)`` float64 (rebuilt only after a change)."""
-        current = [getattr(p.owner, p.attr, None) for p in self.params.values()]
-        stamp = tuple((id(v), getattr(v, "_version", None)) for v in current)
-        if self._packed is not None and self._packed[0] == stamp:
-            return self._packed[1]
-        parts = []
-        for (key, p), v in zip(self.params.items(), current):
+        if self._packed is not None:
+            for owner, attr, value, version in self._packed[0]:
+                if getattr(owner, attr) is not value or value._version != version:
+                    break
+            else:
+                return self._packed[1]
+        parts, seen = [], []
+        for key, p in self.params.items():
             v = _current(p.owner, p.attr, key)
             if tuple(v.shape) != p.shape:
                 raise ShapeError(f"run-time parameter {key!r} changed shape from {p.shape} to {tuple(v.shape)}: "
                                  "set it with SafetyFilter.update (same shape), or rebuild the filter")
             parts.append(v.detach().to(torch.float64).reshape(-1))
+            seen.append((p.owner, p.attr, v, v._version))  # held, so an attribute set anew is told apart
         packed = torch.cat(parts).contiguous() if parts else torch.zeros(0, dtype=torch.float64)
-        self._packed = (stamp, packed)  # holds the tensors, so their ids stay theirs
-        self._held = current
+        self._packed = (seen, packed)
         return packed
 
     @contextmanager

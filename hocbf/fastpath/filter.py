@@ -228,7 +228,7 @@ class FastFilter:
         spec, B = kernel.spec, x.shape[0]
         if t.dtype is not torch.float64:
             t = t.to(torch.float64)
-        extra = self._extra_inputs(kernel, x, t, u_nominal)
+        extra = [kernel.params.vector()] if kernel.params_only else self._extra_inputs(kernel, x, t, u_nominal)
         if kernel.c is not None:
             x, t = x.contiguous(), t.contiguous()
             out = torch.empty(B, kernel.width, dtype=torch.float64)
@@ -267,16 +267,16 @@ class FastFilter:
         """The inputs after ``x, t`` in the kernel's order: the packed remainders ``r``, the nominal ``k``
         (given, or torch's) and the run-time parameters ``p: (P,)``."""
         extra = []
-        for name in kernel.spec.arguments[2:]:
-            if name == "r":
+        for name in kernel.arguments[2:]:
+            if name == "p":
+                extra.append(kernel.params.vector())
+            elif name == "r":
                 extra.append(self._remainders(x, t))
             elif name == "k":
                 if u_nominal is None:
                     with torch.no_grad():
                         u_nominal = self.source.nominal(x, t)
                 extra.append(u_nominal.to(torch.float64).contiguous())
-            elif name == "p":
-                extra.append(kernel.params.vector())
             elif name == "w":
                 extra.append(kernel.weights)
         return extra

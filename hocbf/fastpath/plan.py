@@ -53,6 +53,8 @@ class Kernel:
         layout = self.spec.layout(False)
         self.width = layout.width
         self.offsets = {name: layout.offset(name) for name in layout.sizes}
+        self.arguments = self.spec.arguments
+        self.params_only = self.arguments == ["x", "t", "p"]
         self.residual = "r" in self.spec.inputs
         self.torch_controller = "k" in self.spec.inputs
 
