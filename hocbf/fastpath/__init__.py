@@ -3,8 +3,9 @@
 A layer above the core: ``SafetyFilter(fast="auto")`` (the default) reaches it only through the
 `hocbf.compiled` seam, where this package registers `accelerate` as the ``"fast"`` accelerator.
 The passes, one file each (see ``docs/fastpath.md``): `trace` (aten graph) → `interpret` and the
-`rules_*` tables (scalar `Program`, `scalar`) → `codegen` (C or Python kernel) → `cbuild` (build
-and disk cache) → `plan`/`validate`/`filter` (the runtime filter) and `rollout` (fused RK4).
+`rules_*` tables (scalar `Program`, `scalar`) → `codegen` (C or Python kernel; `network`: a learned
+residual's layers in C) → `cbuild` (build and disk cache) → `plan`/`validate`/`filter` (the runtime
+filter) and `rollout` (fused RK4).
 """
 from __future__ import annotations
 

@@ -135,11 +135,16 @@ def padded(n: int) -> int:
     return -(-n // BLOCK) * BLOCK
 
 
+def padded_widths(net: DenseNetwork) -> list[int]:
+    """The layer widths the kernel computes: the inputs as they are, every output padded to `BLOCK`."""
+    return [net.widths[0]] + [padded(w) for w in net.widths[1:]]
+
+
 def packed_weights(nets: list[DenseNetwork]) -> Tensor:
     """Every layer of ``nets`` as the kernel reads them: ``Wᵀ`` (in × out) then ``b``, padded, one float64 vector."""
     parts = []
     for net in nets:
-        widths = [padded(w) for w in net.widths]
+        widths = padded_widths(net)
         for li, (w, b) in enumerate(net.layers):
             wt = np.zeros((widths[li], widths[li + 1]))
             wt[:w.shape[1], :w.shape[0]] = w.T
@@ -152,7 +157,7 @@ def packed_weights(nets: list[DenseNetwork]) -> Tensor:
 def c_network(index: int, net: DenseNetwork, offset: int) -> tuple[str, int, int, int]:
     """C of ``hocbf_net{index}(ns, Z: (TILE, K), O: (TILE, N), w)`` (its layers at ``w + offset``), with
     its padded input and output widths and the offset after its layers."""
-    widths = [padded(w) for w in net.widths]
+    widths = padded_widths(net)
     calls = []
     for li in range(len(net.layers)):
         k, n = widths[li], widths[li + 1]

@@ -3,8 +3,8 @@
 `simulate_fused` is `hocbf.simulate` for a filter with a fused step, with the same semantics
 (zero-order hold, goal freezing, per-state counters, the same errors); only the nominal
 controller, jets, chains, QP and RK4 run as one generated loop over states, and the per-step
-bookkeeping as two more C calls. The goal test stays in torch, and a learned residual whose network
-is not fused (`network`).
+bookkeeping as two more C calls. The goal test stays in torch, and so does a learned residual whose
+network is not fused into the kernel (`network`).
 """
 from __future__ import annotations
 
