@@ -8,7 +8,7 @@ import pandas as pd
 import pytest
 
 from hocbf.cli import main
-from hocbf.study import Study
+from hocbf.study import Study, load_study
 
 STUDIES = Path(__file__).resolve().parents[1] / "studies"
 
@@ -22,7 +22,8 @@ def test_mujoco_moving_quick_runs_through_the_cli(tmp_path, monkeypatch):
     table = pd.read_parquet(tmp_path / "out" / "results.parquet")
     oracle = table[table["method"] == "oracle"]
     assert oracle["note"].str.contains("has no model").all()
-    assert (table.loc[table["method"] != "oracle", "trajectories"] == 20).all()
+    starts = load_study(STUDIES / "mujoco-moving.toml", quick=True).evaluation.starts  # the --quick starts
+    assert (table.loc[table["method"] != "oracle", "trajectories"] == starts).all()
     assert (table["nonfinite"] == 0).all()
 
 
