@@ -180,7 +180,7 @@ def test_concurrent_runs_into_one_folder_one_wins_the_others_are_refused(tmp_pat
     wins = [o for o in outcomes if isinstance(o, pd.DataFrame)]
     refused = [o for o in outcomes if isinstance(o, ConfigError)]
     assert len(wins) >= 1 and len(wins) + len(refused) == runners
-    assert all("in use by another hocbf run (pid" in str(e) for e in refused)
+    assert all("in use by another hocbf run (pid" in str(e) for e in refused), [str(e) for e in refused]
     final = results_io.read_results(out)  # one whole table, never a mix
     pd.testing.assert_frame_equal(results_io.reproducible(final), results_io.reproducible(reference))
     assert sorted(p.name for p in (out / "trajectories").iterdir()) == ["cell-000.npz"]

@@ -8,6 +8,7 @@
 """
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import os
@@ -59,7 +60,8 @@ def prepare_folder(out: Path) -> None:
         Path(out).mkdir(parents=True, exist_ok=True)
         fd, probe = tempfile.mkstemp(prefix=".write-test.", dir=out)
         os.close(fd)
-        os.unlink(probe)
+        with contextlib.suppress(FileNotFoundError):  # a run holding the folder may clean our probe first
+            os.unlink(probe)
     except OSError as exc:
         raise ConfigError(f"output folder {out} is not a writable folder ({exc.strerror or exc}); "
                           "pick another --out") from None
