@@ -76,6 +76,18 @@ class Recorder:
         rec.xs[:, 0] = x
         return rec
 
+    def observe(self, k: int, x: Tensor, t: Tensor, barriers: Sequence[Barrier],
+                goal: Callable[[Tensor], Tensor] | None, stop_on_goal: bool) -> None:
+        """Record step ``k`` at the states ``x: (B, n)``: the barriers' rows, ``min h`` and the goal."""
+        if barriers:
+            h = barrier_values(barriers, x, t)
+            self.hs[:, k] = h
+            self.min_h.copy_(torch.where(self.active, torch.minimum(self.min_h, h.min(1).values), self.min_h))
+        if goal is not None:
+            self.reached |= goal(x) & self.active
+            if stop_on_goal:
+                self.active &= ~self.reached
+
     def trajectory(self, t0: float, dt: float, T: int, tol: float, h_names: Sequence[str] = ()) -> Trajectory:
         """The `Trajectory` of the first ``T`` steps (``h_names``: the columns of ``h``)."""
         B, dtype = self.xs.shape[0], self.xs.dtype
@@ -140,18 +152,10 @@ def simulate(system: System, policy: Policy, x0: Tensor, dt: float, steps: int, 
         filt.check_start(x, t)
     names = barrier_names(barriers, x, t) if barriers else []
     rec = Recorder.start(x, steps, system.control_dim, len(names))
-    xs, us, hs, active, reached, n_steps, infeasible, min_h = (
-        rec.xs, rec.us, rec.hs, rec.active, rec.reached, rec.n_steps, rec.infeasible, rec.min_h)
+    xs, us, active, n_steps, infeasible = rec.xs, rec.us, rec.active, rec.n_steps, rec.infeasible
     T = steps
     for k in range(steps + 1):
-        if barriers:
-            h = barrier_values(barriers, x, t)
-            hs[:, k] = h
-            min_h.copy_(torch.where(active, torch.minimum(min_h, h.min(1).values), min_h))
-        if goal is not None:
-            reached |= goal(x) & active
-            if stop_on_goal:
-                active &= ~reached
+        rec.observe(k, x, t, barriers, goal, stop_on_goal)
         if k == steps or not bool(active.any()):
             T = k
             break

@@ -12,7 +12,7 @@ from torch import Tensor
 from ..barrier import Barrier
 from ..errors import ConfigError, ShapeError
 from ..qp import OPTIMAL
-from ..simulate import Policy, Recorder, Trajectory
+from ..simulate import Policy, Recorder, Trajectory, barrier_names, barrier_values
 from .base import Plant
 
 
@@ -28,10 +28,6 @@ class PlantTrajectory(Trajectory):
     def measured(self) -> Trajectory:
         """The same rollouts as the controller measured them (what learning may use)."""
         return replace(self, x=self.y, h=self.h_y)
-
-
-def _h(barriers: Sequence[Barrier], x: Tensor, t: Tensor) -> Tensor:
-    return torch.stack([bar.h(x, t) for bar in barriers], dim=1)
 
 
 def simulate_plant(plant: Plant, policy: Policy, x0: Tensor, dt: float, steps: int, t0: float = 0.0,
@@ -55,21 +51,17 @@ def simulate_plant(plant: Plant, policy: Policy, x0: Tensor, dt: float, steps: i
     x, t = plant.state.clone(), plant.t.clone()
     if filt is not None and check_start:
         filt.check_start(y, t)
-    rec = Recorder.start(x, steps, plant.control_dim, len(barriers))
+    names = barrier_names(barriers, x, t) if barriers else []
+    rec = Recorder.start(x, steps, plant.control_dim, len(names))
     ys = rec.xs.clone()
     ys[:, 0] = y
     hs_y = rec.hs.clone() if rec.hs is not None else None
     bad = torch.zeros(x0.shape[0], dtype=torch.bool)
     active, T = rec.active, steps
     for k in range(steps + 1):
+        rec.observe(k, x, t, barriers, goal, stop_on_goal)
         if barriers:
-            h = _h(barriers, x, t)
-            rec.hs[:, k], hs_y[:, k] = h, _h(barriers, y, t)
-            rec.min_h.copy_(torch.where(active, torch.minimum(rec.min_h, h.min(1).values), rec.min_h))
-        if goal is not None:
-            rec.reached |= goal(x) & active
-            if stop_on_goal:
-                active &= ~rec.reached
+            hs_y[:, k] = barrier_values(barriers, y, t)
         if k == steps or not bool(active.any()):
             T = k
             break
@@ -90,6 +82,6 @@ def simulate_plant(plant: Plant, policy: Policy, x0: Tensor, dt: float, steps: i
         rec.us[:, k] = torch.where(active[:, None], u, rec.us[:, k])
         t = t + dt
         rec.xs[:, k + 1], ys[:, k + 1] = x, y
-    traj = rec.trajectory(t0, dt, T, tol)
+    traj = rec.trajectory(t0, dt, T, tol, names)
     return PlantTrajectory(**vars(traj), y=ys[:, : T + 1], h_y=None if hs_y is None else hs_y[:, : T + 1],
                            nonfinite=bad)
