@@ -1,5 +1,5 @@
-"""The ``hocbf`` command: ``run`` a study, list ``plugins``, ``plot`` a run's figures, ``fit`` a robot log,
-``train-policy`` an RL nominal controller."""
+"""The ``hocbf`` command: ``run`` a study, list ``plugins``, ``plot`` a run's figures, ``render`` one of its
+rollouts, ``fit`` a robot log, ``train-policy`` an RL nominal controller."""
 from __future__ import annotations
 
 import argparse
@@ -71,6 +71,20 @@ def _plot(args: argparse.Namespace) -> int:
         written += animate_run(Path(args.out))
     for path in written:
         print(path)
+    return 0
+
+
+def _render(args: argparse.Namespace) -> int:
+    from .study.render import render_run
+    from .study.render_gl import NoGLError
+
+    try:
+        path = render_run(Path(args.out), cell=args.cell, start=args.start, methods=args.method, fmt=args.format,
+                          frames=args.frames, path=None if args.to is None else Path(args.to))
+    except NoGLError as exc:  # a headless machine without EGL/OSMesa: nothing to draw with, not a failure
+        print(f"hocbf render: skipped: {exc}", file=sys.stderr)
+        return 0
+    print(path)
     return 0
 
 
@@ -197,6 +211,23 @@ def parser() -> argparse.ArgumentParser:
     plot.add_argument("--animate", action="store_true",
                       help="also a GIF per cell: one rollout per method, the obstacles moving (figures/*.gif)")
     plot.set_defaults(func=_plot)
+
+    render = sub.add_parser("render", help="frames of one recorded rollout of a finished run (PNG strip or GIF): "
+                                           "MuJoCo's offscreen renderer on a MuJoCo plant, else matplotlib")
+    render.add_argument("out", help="the run's output folder (holds trajectories/)")
+    render.add_argument("--cell", help="the sweep cell (default: the first)")
+    render.add_argument("--start", type=int, help="the evaluation start, 0 to starts-1 (default: the first one "
+                                                  "unsafe under nominal)")
+    render.add_argument("--method", action="append", metavar="METHOD",
+                        help="a method to draw, repeatable, one row (PNG) or panel (GIF) each (default: nominal and "
+                             "learned)")
+    render.add_argument("--format", choices=("png", "gif"), default="png",
+                        help="png: a strip of frames, each collision's deepest point among them; gif: an animation "
+                             "(default png)")
+    render.add_argument("--frames", type=int, help="frames (default: 6 in a strip, 60 in a GIF)")
+    render.add_argument("--to", metavar="FILE",
+                        help="the file to write (default: OUT/figures/render-<cell>-start<i>.<format>)")
+    render.set_defaults(func=_render)
 
     fit = sub.add_parser("fit", help="learn residuals from a logged robot run (CSV), with a study file's "
                                       "system, barriers, chain and [train] settings")

@@ -31,6 +31,8 @@ def _mujoco() -> Any:
         from mujoco import rollout  # noqa: F401 - the batched stepping
     except ImportError as exc:
         raise ConfigError(f"{EXTRA} ({exc})") from None
+    except RuntimeError as exc:  # mujoco refuses to import with a bad MUJOCO_GL
+        raise ConfigError(f"mujoco does not import: {exc}") from None
     return mujoco
 
 
@@ -208,7 +210,24 @@ class MujocoUnicycle(Plant):
         """An ``MjData`` of robot ``i`` now, the obstacles' mocap bodies moved to this time (for rendering)."""
         m, data = self.mujoco, self.mujoco.MjData(self.model_)
         m.mj_setState(self.model_, data, self._state[i], self._spec)
-        for k, (cx, cy) in enumerate(self.obstacle_centers(float(self._t[i]))):
+        return self._at(data, float(self._t[i]))
+
+    @property
+    def mj_model(self) -> Any:
+        """The ``MjModel`` of one robot and the obstacles (what `hocbf render` draws)."""
+        return self.model_
+
+    def posed(self, x: Sequence[float], t: float, data: Any = None) -> Any:
+        """``data`` (a new ``MjData`` if ``None``) with the chassis at the recorded pose ``x = (x, y, θ)``, its
+        wheels on the ground, and the obstacles at time ``t``: a replay of a stored state, not a simulation."""
+        data = self.mujoco.MjData(self.model_) if data is None else data
+        half = 0.5 * float(x[2])
+        data.qpos[:7] = (float(x[0]), float(x[1]), self.r, math.cos(half), 0.0, 0.0, math.sin(half))
+        return self._at(data, t)
+
+    def _at(self, data: Any, t: float) -> Any:
+        """``data`` with the mocap obstacles moved to time ``t``, its derived quantities computed."""
+        for k, (cx, cy) in enumerate(self.obstacle_centers(t)):
             data.mocap_pos[k, :2] = (cx, cy)
-        m.mj_forward(self.model_, data)
+        self.mujoco.mj_forward(self.model_, data)
         return data
