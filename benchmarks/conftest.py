@@ -1,7 +1,8 @@
 """Benchmark set-up: one torch thread, x64 JAX, and every result as a ratio to its group's baseline.
 
 Each benchmark records ``extra_info``: ``states`` (state-steps per call), ``baseline`` (True for the
-group's reference), and a ``target`` (``max_us_per_state`` or ``min_rate``). The JSON gets, per
+group's reference), and a ``target`` (``max_us_per_state``, ``min_rate``, ``max_seconds`` or ``max_overhead``:
+the benchmark's own ``overhead_vs_bare``, a paired measurement against the group's baseline). The JSON gets, per
 benchmark, ``us_per_state``, ``rate`` (state-steps/s), ``speedup`` (baseline median / its median)
 and ``target_met``; the terminal shows the same table.
 """
@@ -46,6 +47,8 @@ def _summaries(benchmarks) -> list[dict]:
             r["target_met"] = r["rate"] >= target["min_rate"]
         elif "max_seconds" in target:
             r["target_met"] = r["median_s"] <= target["max_seconds"]
+        elif "max_overhead" in target:
+            r["target_met"] = r["info"].get("overhead_vs_bare", float("inf")) <= target["max_overhead"]
         else:
             r["target_met"] = None
     return rows
@@ -75,7 +78,8 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config):
         target = r["target"] or {}
         want = (f"<= {target['max_us_per_state']} us" if "max_us_per_state" in target else
                 f">= {target['min_rate']:.0e}/s" if "min_rate" in target else
-                f"<= {target['max_seconds']} s" if "max_seconds" in target else "")
+                f"<= {target['max_seconds']} s" if "max_seconds" in target else
+                f"<= +{target['max_overhead']:.0%} (paired)" if "max_overhead" in target else "")
         met = {True: " met", False: " NOT met", None: ""}[r["target_met"]]
         tr.write_line(f"{r['group']:<22}{r['name'][:43]:<44}{r['us_per_state']:>12.3f}{r['rate']:>15.3g}"
                       f"{speed:>10}  {want}{met}")
