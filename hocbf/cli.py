@@ -39,6 +39,9 @@ def _run(args: argparse.Namespace) -> int:
 
         written = plot_run(Path(out), formats=("png",))
         print(f"figures: {Path(out) / 'figures'} ({len(written)} PNG; PDF too: hocbf plot {out})")
+    if "nonfinite" in table and table["nonfinite"].fillna(0).sum() > 0:
+        print(f"hocbf run: the plant lost {int(table['nonfinite'].fillna(0).sum())} rollout(s) partway (NaN/inf): "
+              f"see the nonfinite and note columns of {Path(out) / 'results.csv'}", file=sys.stderr)
     failed = list(dict.fromkeys(table.loc[table["status"] != "ok", "cell"])) if "status" in table else []
     if failed:
         print(f"hocbf run: {len(failed)} cell(s) failed ({', '.join(failed)}): see the error column of "

@@ -68,6 +68,21 @@ def test_noise_has_the_stated_std_per_entry_and_is_fresh_each_step():
     assert abs(float(corr)) < 0.06  # a new draw each measurement, not a fixed offset
 
 
+def test_noise_is_one_seeded_randn_per_measurement_bit_for_bit():
+    # the stream every noisy run so far was drawn from (results stay reproducible across versions)
+    std = torch.tensor([0.05, 0.2, 0.01], dtype=torch.float64)
+    plant = MeasurementNoise(ModelPlant(make_system("unicycle"), seed=3), std.tolist())
+    x0, u = starts(5), torch.full((5, 1), 0.4, dtype=torch.float64)
+    got = [plant.reset(x0) - plant.state]
+    for _ in range(4):
+        y = plant.step(u, DT)
+        got.append(y - plant.state)
+    g = torch.Generator().manual_seed(3 * 7919 + 1)
+    want = [torch.randn((5, 3), generator=g, dtype=torch.float64) * std for _ in range(5)]
+    for k, (a, b) in enumerate(zip(got, want)):
+        assert torch.allclose(a, b, rtol=0, atol=1e-15), k  # y - x: the draw, up to the rounding of x + ε
+
+
 def test_delay_shifts_the_measurement_by_k_steps():
     real = make_system("unicycle")
     u = torch.linspace(-1, 1, 6, dtype=torch.float64)[:, None]
@@ -203,6 +218,27 @@ def test_oracle_row_says_why_without_a_model_and_resume_continues(tmp_path, monk
     nominal = resumed[resumed["method"] == "nominal"]
     assert (nominal["note"] == "").all() and nominal["safe_rate"].notna().all()
     assert nominal["min_h"].iloc[0] != nominal["min_h"].iloc[1]  # the noise axis reached the plant
+
+
+def test_a_study_whose_plant_loses_a_rollout_marks_it_names_it_and_goes_on(tmp_path):
+    from hocbf.study import results as results_io
+
+    register("plants", "test-loses-row-0", lambda seed=0, u=0.7: LosesRowZero(make_system("unicycle", u=u), seed=seed))
+    try:
+        s = study(plant={"name": "test-loses-row-0"}, sweep={"cells": [{"plant.u": 0.7}, {"plant.u": 0.9}]},
+                  evaluation={**STUDY["evaluation"], "methods": ["none", "nominal"]})
+        with pytest.warns(runner.PlantLostWarning, match=r"cell 'plant.u=0.7', method 'none': plant "
+                                                          r"'test-loses-row-0' lost 1 of 4 rollouts.*starts \[0\]"):
+            table = s.run(tmp_path, progress=False)
+    finally:
+        unregister("plants", "test-loses-row-0")
+    assert (table["status"] == "ok").all() and len(table) == 4  # both cells finished
+    assert table["nonfinite"].tolist() == [1, 1, 1, 1]
+    assert table["note"].str.contains(r"lost 1 of 4 rollouts partway.*at starts \[0\]").all()
+    assert table["mean_steps"].lt(120).all()  # start 0 stopped at its fourth step, the others ran on
+    arrays = results_io.load_trajectories(tmp_path, 0)
+    assert arrays["nominal"]["nonfinite"].tolist() == [True, False, False, False]
+    assert int(arrays["nominal"]["steps"][0]) == 3
 
 
 def test_study_plant_fields_are_checked_and_named():

@@ -48,6 +48,7 @@ class Recorded:
     h: np.ndarray | None
     steps: int
     reached: bool = False
+    lost: bool = False
 
     def upto(self, k: int) -> np.ndarray:
         """The states ``(j+1, n)`` until step ``k`` (held at the last one after the rollout ended)."""
@@ -66,7 +67,7 @@ class Recorded:
         h = self.h_at(k)
         text = "" if h != h else f"h = {h:.2f}"
         if k > self.steps:
-            text += " (at the goal)" if self.reached else " (ended)"
+            text += " (lost: NaN)" if self.lost else " (at the goal)" if self.reached else " (ended)"
         return text.strip(), (st.UNSAFE if h < 0 else "k")
 
 
@@ -91,7 +92,7 @@ def render_run(out: Path, cell: str | None = None, start: int | None = None, met
     i = _pick_start(config, arrays, start)
     rolls = [Recorded(m, arrays[m]["x"][i].astype(np.float64),
                       arrays[m]["h"][i].min(-1) if "h" in arrays[m] else None, int(arrays[m]["steps"][i]),
-                      bool(arrays[m]["reached_goal"][i]))
+                      bool(arrays[m]["reached_goal"][i]), bool(arrays[m].get("nonfinite", [False] * (i + 1))[i]))
              for m in shown]
     t = max((arrays[m]["t"] for m in shown), key=len)  # the longest recorded clock
     last = min(max(r.steps for r in rolls), len(t) - 1)

@@ -33,6 +33,10 @@ from .training import Trained, train, train_config
 
 #: the ``status`` of a row whose cell finished, and of one whose cell raised (its ``error`` says what)
 OK, FAILED = "ok", "failed"
+class PlantLostWarning(UserWarning):
+    """A plant lost rollouts partway (NaN/inf, an unstable engine step): they are marked, the study goes on."""
+
+
 #: the integer columns of the table (nullable where a cell failed)
 COUNTS = ("trajectories", "unsafe", "qp_infeasible", "qp_infeasible_steps")
 #: the measured columns of a row, in order (blank in a failed cell's rows)
@@ -113,7 +117,16 @@ def summarize(scene: Scene, method: str, traj: Trajectory, trained: Trained | No
     if cfg.plant is not None:  # plant studies only: the other tables stay as they were
         lost = getattr(traj, "nonfinite", None)
         row.update(nonfinite=int(lost.sum()) if lost is not None else 0, note="")
+        if row["nonfinite"]:
+            row["note"] = lost_note(scene, lost)
     return row
+
+
+def lost_note(scene: Scene, lost: torch.Tensor) -> str:
+    """What the ``note`` column says of rollouts the plant lost (``lost: (N,)`` bool)."""
+    starts = torch.nonzero(lost).flatten().tolist()
+    return (f"plant {scene.plant.name!r} lost {len(starts)} of {len(lost)} rollouts partway (state NaN/inf or an "
+            f"unstable engine step) at starts {starts}: each is frozen at its last finite state")
 
 
 def no_model_row(scene: Scene, method: str) -> dict[str, Any]:
@@ -159,6 +172,8 @@ def _arrays(traj: Trajectory) -> dict[str, np.ndarray]:
            "min_h": traj.min_h.numpy(), "reached_goal": traj.reached_goal.numpy()}
     if traj.h is not None:
         out["h"] = traj.h.float().numpy()
+    if getattr(traj, "nonfinite", None) is not None:
+        out["nonfinite"] = traj.nonfinite.numpy()  # rollouts the plant lost (hocbf render says so)
     return out
 
 
@@ -190,6 +205,9 @@ def run_cell(config: StudyConfig, cell: Cell, progress: bool = False) -> CellOut
             seconds = time.perf_counter() - start
             rows.append(summarize(scene, method.name, traj, t_res, seconds))
             arrays[method.name] = _arrays(traj)
+            if rows[-1].get("nonfinite"):  # the study goes on; the row's note says the same
+                warnings.warn(f"{config.name}: cell {cell.name!r}, method {method.name!r}: {rows[-1]['note']}",
+                              PlantLostWarning, stacklevel=2)
             bar.update()
         bar.close()
     return CellOutcome(cell, rows, arrays)
