@@ -90,8 +90,11 @@ def _fit(args: argparse.Namespace) -> int:
     train_cfg = train_config(scene, training)
     path = fit_log(args.log, scene.nominal_filter, train_cfg, out=args.out, time=args.time, state=args.state,
                    control=args.control, run=args.run, epochs=args.epochs)
+    from .learning.checkpoint import read_checkpoint
+
+    windows = read_checkpoint(path)[1].get("diff_windows") or []
     print(f"{len(scene.cbfs)} residual(s) ({', '.join(s.label for s in config.barriers_of(scene.cell))}, "
-          f"orders={training.orders}) -> {path}")
+          f"orders={training.orders}, {train_cfg.diff_method} half-width {windows}) -> {path}")
     print(fit_usage(args.study, args.cell, path))
     return 0
 

@@ -89,6 +89,10 @@ def test_margin_is_the_error_quantile_near_the_boundary():
     cal = margin_calibration(cbf, None, rows, quantile=0.9, near=1.0)
     assert (cal.n, cal.rows, cal.rank, cal.scope) == (20, 400, 19, "trajectory")  # ⌈21·0.9⌉ = 19 of 20
     assert cal.achieved == pytest.approx(19 / 21) and cal.nominal == 0.9 and not cal.short
+    # the empirical coverage: the held-out rows whose error passes ε (offset 398/3990 is ε: only the last row)
+    assert cal.heldout == 400 and cal.exceeded == pytest.approx(1 / 400, abs=1e-12)
+    by_row = margin_calibration(cbf, None, rows, quantile=0.9, near=1.0, scope="row")
+    assert by_row.exceeded == pytest.approx(39 / 400, abs=1e-12)  # rows 361 … 399 lie above the 361st smallest
     with pytest.warns(CoverageWarning, match="moving-circle.*20 held-out"):
         short = margin_calibration(cbf, None, rows, quantile=0.97, near=1.0)
     assert short.achieved == pytest.approx(20 / 21) and short.short and short.margin == pytest.approx(0.1)

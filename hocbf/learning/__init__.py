@@ -10,6 +10,7 @@ from typing import Any
 _EXPORTS = {
     "ReplayBuffer": "buffer",
     "Differentiator": "targets", "Targets": "targets", "differentiate": "targets",
+    "choose_window": "window", "noise_level": "window",
     "StateFeatures": "features", "default_features": "features",
     "MLPResidual": "mlp", "WithoutMargin": "mlp",
     "ResidualLearner": "lightning_module", "corrected_derivatives": "lightning_module",

@@ -158,21 +158,29 @@ def _bucket_targets(log: Log, cbf: HOCBF, diff: Any, first: np.ndarray, lengths:
     return targets
 
 
-def log_buffer(log: Log, cbfs: Sequence[HOCBF], config: TrainConfig, segments: int = 8) -> ReplayBuffer:
+def log_buffer(log: Log, cbfs: Sequence[HOCBF], config: TrainConfig, segments: int = 8,
+               windows: list[int] | None = None) -> ReplayBuffer:
     """The measured rows of every barrier; a single run is cut into ``segments`` pseudo-runs for held-out splits.
 
     Runs are differentiated in groups of lengths within a factor 2 (memory: at most twice the log's rows),
-    and the rows kept in log order (by run, then step)."""
+    and the rows kept in log order (by run, then step). ``diff_window = "auto"`` chooses one half-width per
+    barrier on the group of the longest runs (the noise level estimated from the log); it is appended to
+    ``windows`` when given."""
     buffer = ReplayBuffer(config.capacity, config.seed)
-    diff = config.differentiator()
     first, lengths = run_bounds(log.run)
     groups = np.ceil(np.log2(np.maximum(lengths, 1))).astype(np.int64)
     for i, cbf in enumerate(cbfs):
-        parts = [_bucket_targets(log, cbf, diff, first, lengths, np.flatnonzero(groups == g))
-                 for g in np.unique(groups)]
+        diff = config.differentiator()
+        parts = []
+        for g in np.unique(groups)[::-1]:  # the longest runs first: they choose an "auto" window
+            parts.append(_bucket_targets(log, cbf, diff, first, lengths, np.flatnonzero(groups == g)))
+            diff = diff.with_window(parts[0].window) if diff.auto else diff
+        if windows is not None:
+            windows.append(int(parts[0].window))
         order = np.lexsort((np.concatenate([p.step for p in parts]), np.concatenate([p.state for p in parts])))
         targets = Targets(**{f.name: np.concatenate([getattr(p, f.name) for p in parts])[order]
-                             for f in dataclasses.fields(Targets)})
+                             for f in dataclasses.fields(Targets) if f.name not in ("window", "noise_std")},
+                          window=parts[0].window, noise_std=parts[0].noise_std)
         if len(targets) == 0:
             need = 2 * diff.reach(cbf.relative_degree) + 1
             raise LogError(f"the log's runs are too short to differentiate: at least {need} rows per run are "
@@ -261,7 +269,8 @@ def fit_log(log: str | os.PathLike | pd.DataFrame, system: System | SafetyFilter
     parsed = read_log(log, system, time=time, state=state, control=control, run=run)
     passes = epochs if epochs is not None else config.epochs * config.rounds
     with training_context(config.num_threads, quiet=not config.progress):
-        buffer = log_buffer(parsed, cbfs, config)
+        windows: list[int] = []
+        buffer = log_buffer(parsed, cbfs, config, windows=windows)
         ids = buffer.trajectory_ids()
         if len(ids) < 2:
             raise LogError("the log is too short to hold out data for the RMSE and the margin")
@@ -276,5 +285,6 @@ def fit_log(log: str | os.PathLike | pd.DataFrame, system: System | SafetyFilter
             models.append(model)
         rmse, margins = finish(cbfs, models, buffer, calib, config)
     extra = {"source": "fit_log", "rows": len(buffer), "rmse": rmse, "margins": margins, "config": config.to_dict(),
+             "diff_windows": windows,
              "epochs": passes}
     return save_residuals(out, models, extra)

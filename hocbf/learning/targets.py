@@ -6,6 +6,10 @@ derivatives at ``t_k``: ``"central"`` interpolates the smallest symmetric stenci
 ``"savgol"`` (Savitzky–Golay) fits a lower-degree polynomial to a wider window by least squares.
 Times may be non-uniform (a robot's log); a uniform grid computes the weights once.
 
+``window = "auto"`` (the Savitzky–Golay default) picks the half-width from the data (`choose_window`):
+the one whose predicted mean-squared error of ``h^(r)``, noise variance × the sum of the squared
+weights plus the squared bias of the first Taylor term the fit does not reproduce, is least.
+
 Under zero-order hold ``h^(r)`` jumps with ``u``, so the ``h^(r)`` estimate at ``t_k`` is an
 average of ``drift + gain·u`` over the stencil: it is paired with the same average of the
 controls (its Peano kernel), e.g. ``(u_{k−1} + u_k)/2`` for the second central difference.
@@ -24,6 +28,9 @@ from hocbf.errors import ConfigError
 
 Method = Literal["central", "savgol"]
 METHODS = ("central", "savgol")
+AUTO = "auto"
+#: the widest half-width (in stencil points) `choose_window` tries
+MAX_WINDOW = 30
 
 
 @dataclass(frozen=True)
@@ -33,14 +40,15 @@ class Differentiator:
     Args:
         method: ``"central"`` (interpolating stencil, the default) or ``"savgol"``.
         step: the spacing of the stencil in samples (``h_{k±step}``, …).
-        window: Savitzky–Golay half-width in stencil points (``2·window + 1`` points);
-            ``None``: ``ceil(r/2) + 2``. Ignored by ``"central"`` (half-width ``ceil(r/2)``).
+        window: Savitzky–Golay half-width in stencil points (``2·window + 1`` points), or ``"auto"``
+            (also ``None``): chosen per call of `differentiate` from the noise level (`choose_window`).
+            Ignored by ``"central"`` (half-width ``ceil(r/2)``).
         degree: Savitzky–Golay polynomial degree (``>= r``); ``None``: ``r + 1``.
     """
 
     method: Method = "central"
     step: int = 1
-    window: int | None = None
+    window: int | Literal["auto"] | None = None
     degree: int | None = None
 
     def __post_init__(self) -> None:
@@ -48,18 +56,31 @@ class Differentiator:
             raise ConfigError(f"differentiation method must be one of {METHODS}, got {self.method!r}")
         if int(self.step) != self.step or self.step < 1:
             raise ConfigError(f"differentiation step must be an integer >= 1 (samples), got {self.step!r}")
-        if self.window is not None and (int(self.window) != self.window or self.window < 1):
-            raise ConfigError(f"savgol window (half-width) must be an integer >= 1, got {self.window!r}")
+        w = self.window
+        if w is not None and w != AUTO and (isinstance(w, (bool, str)) or int(w) != w or w < 1):
+            raise ConfigError(f'savgol window (half-width) must be an integer >= 1 or "auto", got {w!r}')
+
+    @property
+    def auto(self) -> bool:
+        """Whether the Savitzky–Golay half-width is chosen from the data."""
+        return self.method == "savgol" and self.window in (None, AUTO)
+
+    def with_window(self, window: int) -> Differentiator:
+        """The same settings with a fixed half-width."""
+        return Differentiator(self.method, self.step, int(window), self.degree)
 
     def half_width(self, r: int) -> int:
-        """Stencil half-width in stencil points for order ``r``."""
+        """Stencil half-width in stencil points for order ``r`` (``"auto"``: the narrowest it may choose)."""
         if self.method == "central":
             return math.ceil(r / 2)
-        return self.window if self.window is not None else math.ceil(r / 2) + 2
+        if self.auto:
+            degree = self.degree if self.degree is not None else r + 1
+            return max(math.ceil(r / 2) + 1, math.ceil(max(degree, r) / 2))
+        return int(self.window)
 
-    def poly_degree(self, r: int) -> int:
-        """The degree of the fitted polynomial for order ``r``."""
-        points = 2 * self.half_width(r) + 1
+    def poly_degree(self, r: int, window: int | None = None) -> int:
+        """The degree of the fitted polynomial for order ``r`` (at half-width ``window``, default `half_width`)."""
+        points = 2 * (self.half_width(r) if window is None else window) + 1
         if self.method == "central":
             return points - 1
         degree = self.degree if self.degree is not None else r + 1
@@ -70,7 +91,7 @@ class Differentiator:
         return degree
 
     def reach(self, r: int) -> int:
-        """How many samples the stencil reaches on each side of ``t_k``."""
+        """How many samples the stencil reaches on each side of ``t_k`` (``"auto"``: at least)."""
         return self.half_width(r) * self.step
 
 
@@ -82,7 +103,8 @@ class Targets:
     ``step``); ``derivs: (N, r)`` = the estimates of ``h^(1) … h^(r)``; ``u: (N, m)`` the control
     paired with ``h^(r)``; ``u_lower: (N, r−1, m)`` the control weighting each lower estimate picked
     up from the jumps of ``u`` (it measures ``h^(m) + G·u_lower_m``, ``G`` the real ``L_g h^(r−1)``);
-    ``h: (N,)`` the sampled value itself.
+    ``h: (N,)`` the sampled value itself; ``window`` the half-width used (stencil points) and ``noise_std``
+    the noise level of ``h`` it was chosen for (NaN unless the window was ``"auto"``).
     """
 
     state: np.ndarray
@@ -91,6 +113,8 @@ class Targets:
     u: np.ndarray
     u_lower: np.ndarray
     h: np.ndarray
+    window: int = 0
+    noise_std: float = math.nan
 
     def __len__(self) -> int:
         return len(self.step)
@@ -126,23 +150,30 @@ def control_weights(weights: np.ndarray, offsets: np.ndarray, edges: np.ndarray,
 
 
 def differentiate(h: np.ndarray, times: np.ndarray, u: np.ndarray, lengths: np.ndarray, r: int,
-                  diff: Differentiator | None = None) -> Targets:
+                  diff: Differentiator | None = None, noise_std: float | None = None) -> Targets:
     """Targets on every interior sample of each trajectory's active part.
 
     ``h: (B, T+1)`` sampled barrier values; ``times: (T+1,)`` shared or ``(B, T+1)`` per
     trajectory (increasing; non-uniform steps get per-row weights); ``u: (B, T, m)`` held
     controls (``u[:, k]`` on ``[t_k, t_{k+1}]``); ``lengths: (B,)`` active steps per trajectory
-    (samples ``0 … lengths[b]`` are used).
+    (samples ``0 … lengths[b]`` are used). ``noise_std``: the std of the noise on each sample of ``h``,
+    for ``window="auto"`` (``None``: estimated from ``h``, `noise_level`).
     """
     diff = diff or Differentiator()
     h, u = np.asarray(h, dtype=np.float64), np.asarray(u, dtype=np.float64)
     times, lengths = np.asarray(times, dtype=np.float64), np.asarray(lengths, dtype=np.int64)
+    if r < 1:
+        raise ConfigError(f"relative degree must be >= 1, got {r}")
+    sigma = math.nan
+    if diff.auto:
+        from .window import choose_window
+
+        window, sigma = choose_window(h, times, lengths, r, diff, noise_std)
+        diff = diff.with_window(window)
     B, T1 = h.shape
     s, w = diff.step, diff.half_width(r)
     reach = w * s
     degree = diff.poly_degree(r)
-    if r < 1:
-        raise ConfigError(f"relative degree must be >= 1, got {r}")
     steps = np.arange(reach, T1 - reach)
     valid = steps[None, :] <= (lengths[:, None] - reach)  # (B, K): the stencil lies in the active part
     state, col = np.nonzero(valid)
@@ -150,7 +181,7 @@ def differentiate(h: np.ndarray, times: np.ndarray, u: np.ndarray, lengths: np.n
     if len(step) == 0:
         m = u.shape[-1]
         return Targets(state=state, step=step, derivs=np.zeros((0, r)), u=np.zeros((0, m)),
-                       u_lower=np.zeros((0, r - 1, m)), h=np.zeros(0))
+                       u_lower=np.zeros((0, r - 1, m)), h=np.zeros(0), window=w, noise_std=sigma)
     window = np.arange(-reach, reach + 1)  # every sample the stencil spans (edges of the held intervals)
     points = window[::s]  # the stencil's own samples
     grid = np.broadcast_to(times, (B, T1)) if times.ndim == 1 else times
@@ -166,4 +197,4 @@ def differentiate(h: np.ndarray, times: np.ndarray, u: np.ndarray, lengths: np.n
     held = u[state[:, None], step[:, None] + window[:-1]]  # (N, 2·reach, m)
     paired = np.einsum("nri,nim->nrm", np.broadcast_to(omega, (len(step), *omega.shape[1:])), held)
     return Targets(state=state, step=step, derivs=derivs, u=paired[:, r - 1], u_lower=paired[:, : r - 1],
-                   h=h[state, step])
+                   h=h[state, step], window=w, noise_std=sigma)

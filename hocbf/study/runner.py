@@ -38,7 +38,7 @@ COUNTS = ("trajectories", "unsafe", "qp_infeasible", "qp_infeasible_steps")
 #: the measured columns of a row, in order (blank in a failed cell's rows)
 MEASURES = ("trajectories", "unsafe", "safe_rate", "safe_rate_tol", "goal_rate", "min_h", "median_min_h",
             "qp_infeasible", "qp_infeasible_steps", "mean_steps", "train_seconds", "eval_seconds", "residual_rmse",
-            "margin", "margin_n", "margin_coverage", "margin_coverage_achieved")
+            "margin", "margin_n", "margin_coverage", "margin_coverage_achieved", "margin_exceeded", "diff_window")
 
 
 @dataclass
@@ -104,10 +104,12 @@ def summarize(scene: Scene, method: str, traj: Trajectory, trained: Trained | No
         "eval_seconds": seconds,
         "residual_rmse": trained.rmse if trained is not None else float("nan"),
         "margin": float("nan") if trained is None else (trained.margin if method == "learned" else 0.0),
-        # the conformal margin's held-out count and coverage, asked for and achieved (issue: n too small for q)
+        # the conformal margin's held-out count and coverage, asked for and achieved (issue: n too small for q),
+        # and the fraction of held-out rows whose constraint error exceeds it
         **{key: getattr(trained, attr) if trained is not None and method == "learned" else float("nan")
            for key, attr in (("margin_n", "margin_n"), ("margin_coverage", "coverage"),
-                             ("margin_coverage_achieved", "coverage_achieved"))},
+                             ("margin_coverage_achieved", "coverage_achieved"), ("margin_exceeded", "exceeded"))},
+        "diff_window": trained.diff_window if trained is not None else float("nan"),
         "status": OK, "error": "",
     })
     if cfg.plant is not None:  # plant studies only: the other tables stay as they were

@@ -24,7 +24,9 @@ SPAWNING = ("spawn", "fork", "notebook")
 class Trained:
     """The residuals of one training (one per barrier), its wall ``seconds``, held-out ``rmse`` and ``margin``
     (both averaged over barriers), and the margin's calibration: the fewest held-out scores ``margin_n``
-    over barriers, the ``coverage`` asked for and the least ``coverage_achieved`` (NaN without a margin)."""
+    over barriers, the ``coverage`` asked for and the least ``coverage_achieved`` (NaN without a margin), the
+    largest ``exceeded`` fraction of held-out rows whose constraint error passes the margin, and the widest
+    differentiation half-width ``diff_window`` of the last round (chosen from the noise level by default)."""
 
     residuals: list[ResidualModel]
     seconds: float
@@ -33,6 +35,8 @@ class Trained:
     margin_n: float = float("nan")
     coverage: float = float("nan")
     coverage_achieved: float = float("nan")
+    exceeded: float = float("nan")
+    diff_window: float = float("nan")
 
 
 def train_config(scene: Scene, training: Training) -> Any:
@@ -51,6 +55,8 @@ def train_config(scene: Scene, training: Training) -> Any:
                           f"hocbf.learning.TrainConfig: {', '.join(sorted(fields))}")
     settings.update(config.train)
     settings.update(train_changes(scene.cell))  # a sweep's train.<field> of this cell
+    if "diff_method" not in settings and _noisy(scene):
+        settings["diff_method"] = "savgol"  # noisy measurements: Savitzky-Golay, its window from the noise level
     settings.update(orders=training.orders, margin=training.margin)
     try:
         train_cfg = TrainConfig(**settings)
@@ -60,6 +66,14 @@ def train_config(scene: Scene, training: Training) -> Any:
     _check_memory(train_cfg, scene)
     _check_launch(train_cfg, config.source)
     return train_cfg
+
+
+def _noisy(scene: Scene) -> bool:
+    """Whether the scene's plant declares measurement noise."""
+    from ..learning.noise import declared_noise
+
+    std = declared_noise(scene.plant)
+    return std is not None and bool((std > 0).any())
 
 
 #: Lightning's accelerator names (whether this machine has one is not checked: a Ray cluster's nodes may)
@@ -136,10 +150,13 @@ def train(scene: Scene, training: Training) -> Trained:
     seconds = float(getattr(result, "seconds", time.perf_counter() - start))
     calibrations = [c for c in getattr(result, "coverage", []) if c]
     nan = float("nan")
+    last = [w[-1] for w in getattr(result, "windows", []) if w]
     return Trained(list(result.residuals), seconds, _mean_rmse(result.rmse), _mean(result.margins),
                    min((float(c["n"]) for c in calibrations), default=nan),
                    max((float(c["nominal"]) for c in calibrations), default=nan),
-                   min((float(c["achieved"]) for c in calibrations), default=nan))
+                   min((float(c["achieved"]) for c in calibrations), default=nan),
+                   max((float(c.get("exceeded", nan)) for c in calibrations), default=nan),
+                   float(max(last)) if last else nan)
 
 
 def _mean(values: Any) -> float:
