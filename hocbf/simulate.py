@@ -13,6 +13,7 @@ from .barrier import Barrier
 from .compiled import FusedRollout
 from .errors import ConfigError, NonFiniteError
 from .qp import OPTIMAL
+from .residual import observe_histories, start_histories
 from .system import System, check_batch
 
 Policy = Callable[[Tensor, Tensor], Tensor]
@@ -153,6 +154,7 @@ def simulate(system: System, policy: Policy, x0: Tensor, dt: float, steps: int, 
     names = barrier_names(barriers, x, t) if barriers else []
     rec = Recorder.start(x, steps, system.control_dim, len(names))
     xs, us, active, n_steps, infeasible = rec.xs, rec.us, rec.active, rec.n_steps, rec.infeasible
+    start_histories(policy, x)
     T = steps
     for k in range(steps + 1):
         rec.observe(k, x, t, barriers, goal, stop_on_goal)
@@ -165,6 +167,7 @@ def simulate(system: System, policy: Policy, x0: Tensor, dt: float, steps: int, 
             infeasible += ((result.status != OPTIMAL) & active).long()
         else:
             u = policy(x, t)
+        observe_histories(policy, x, u)
         x_next = rk4_step(system, x, t, u, dt)
         if not bool(torch.isfinite(x_next).all()):
             bad = int(torch.nonzero(~torch.isfinite(x_next).all(1))[0])
@@ -183,6 +186,8 @@ def _fused_step(filt, system: System, dt: float, x0: Tensor, barriers: list[Barr
     make = getattr(filt, "fused_step", None)
     if make is None or x0.dtype != torch.float64 or x0.device.type != "cpu":
         return None
+    if any(getattr(res, "history", 0) for res in filt.residuals if res is not None):
+        return None  # a residual with a history: the step loop keeps it (the fused rollout has no place for it)
     if [id(b) for b in barriers] != [id(cbf.barrier) for cbf in filt.cbfs]:
         return None
     return make(system, dt)

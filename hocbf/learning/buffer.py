@@ -32,7 +32,8 @@ class ReplayBuffer:
     Columns: ``x: (N, n)``, ``t: (N,)``, ``u: (N, m)`` (the control paired with ``h^(r)``),
     ``u_lower: (N, r−1, m)`` (the controls the lower estimates picked up, see `Targets`),
     ``targets: (N, r)`` = ``h^(1) … h^(r)`` (both NaN-padded past a barrier's own ``r``),
-    ``h: (N,)``, ``barrier: (N,)`` (index of the barrier in the filter), ``trajectory: (N,)`` (id).
+    ``h: (N,)``, ``barrier: (N,)`` (index of the barrier in the filter), ``trajectory: (N,)`` (id), and with
+    history features ``history: (N, k, n + m)`` (the last ``k`` measured states and inputs, `hocbf.learning.history`).
 
     Args:
         capacity: the most rows kept.
@@ -67,10 +68,16 @@ class ReplayBuffer:
         self._next_trajectory += count
         return ids
 
-    def add(self, x, t, u, targets, h, barrier, trajectory, u_lower=None) -> None:
+    def add(self, x, t, u, targets, h, barrier, trajectory, u_lower=None, history=None) -> None:
         """Append rows: ``x: (N, n)``, ``t, h: (N,)``, ``u: (N, m)``, ``targets: (N, r)``,
-        ``u_lower: (N, r−1, m)`` (default zeros), ``barrier, trajectory: (N,)`` or scalars."""
+        ``u_lower: (N, r−1, m)`` (default zeros), ``barrier, trajectory: (N,)`` or scalars, ``history:
+        (N, k, n + m)`` (only in a buffer that holds histories: every row then has one)."""
         rows = {"x": _as_2d(x), "t": _as_1d(t), "u": _as_2d(u), "targets": _as_2d(targets), "h": _as_1d(h)}
+        if history is not None:
+            rows["history"] = _as_array(history)
+        if self._data is not None and ("history" in self._data) != ("history" in rows):
+            raise ShapeError("ReplayBuffer.add: every row of a buffer has a history, or none does "
+                             f"(this buffer {'has' if 'history' in self._data else 'has no'} history column)")
         N, m = rows["u"].shape
         r = rows["targets"].shape[1]
         lower = np.zeros((N, r - 1, m)) if u_lower is None else _as_array(u_lower)
@@ -87,8 +94,8 @@ class ReplayBuffer:
         self._allocate(rows)
         data = self._data
         assert data is not None
-        for name in ("x", "u"):
-            if rows[name].shape[1] != data[name].shape[1]:
+        for name in ("x", "u", "history"):
+            if name in rows and rows[name].shape[1:] != data[name].shape[1:]:
                 raise ShapeError(f"ReplayBuffer.add: {name} has {rows[name].shape[1]} columns, the buffer "
                                  f"{data[name].shape[1]}")
         for name in _ORDER_COLUMNS:  # NaN-pad the per-order columns to the widest relative degree
@@ -110,18 +117,25 @@ class ReplayBuffer:
         self._size = min(self.capacity, self._size + N)
 
     def add_trajectory(self, traj: Trajectory, targets: Targets, barrier: int = 0,
-                       trajectory_ids: np.ndarray | None = None) -> None:
+                       trajectory_ids: np.ndarray | None = None, history: int = 0) -> None:
         """Append the measured rows of one barrier of a rollout batch.
 
         ``targets`` come from `differentiate` on ``traj.h[..., barrier]``; ``trajectory_ids: (B,)``
-        names each rollout of the batch (default: fresh ids).
+        names each rollout of the batch (default: fresh ids); ``history > 0`` also stores each row's last
+        ``history`` states and inputs (`hocbf.learning.history.history_rows`).
         """
         ids = self.new_trajectory_ids(traj.batch) if trajectory_ids is None else np.asarray(trajectory_ids)
         if ids.shape != (traj.batch,):
             raise ShapeError(f"trajectory_ids must have shape ({traj.batch},), got {ids.shape}")
         x = traj.x.detach().cpu().numpy()[targets.state, targets.step]
         t = traj.t.detach().cpu().numpy()[targets.step]
-        self.add(x, t, targets.u, targets.derivs, targets.h, barrier, ids[targets.state], targets.u_lower)
+        past = None
+        if history > 0:
+            from .history import history_rows
+
+            past = history_rows(traj.x.detach().cpu().numpy(), traj.u.detach().cpu().numpy(), targets.state,
+                                targets.step, history)
+        self.add(x, t, targets.u, targets.derivs, targets.h, barrier, ids[targets.state], targets.u_lower, past)
 
     def _allocate(self, rows: Mapping[str, np.ndarray]) -> None:
         if self._data is not None:

@@ -23,6 +23,7 @@ from hocbf.errors import CheckpointError
 from hocbf.system import System
 
 from .features import Features, StateFeatures
+from .history import HistoryResidual
 from .mlp import MLPResidual
 
 FORMAT = "hocbf.residuals"
@@ -178,9 +179,10 @@ def load_residuals(path: str | os.PathLike, cbfs: HOCBF | Sequence[HOCBF] | None
         try:
             if feats is None and cfg.get("features") is not None:
                 feats = StateFeatures.from_spec(cfg["features"], barrier)
-            model = MLPResidual(cfg["relative_degree"], cfg["control_dim"], cfg["in_dim"], features=feats,
-                                orders=cfg["orders"], hidden=cfg["hidden"], activation=cfg["activation"],
-                                dtype=cfg["dtype"], meta=meta)
+            past = {"history": cfg["history"], "state_dim": cfg["state_dim"]} if cfg.get("history") else {}
+            model = (HistoryResidual if past else MLPResidual)(
+                cfg["relative_degree"], cfg["control_dim"], cfg["in_dim"], features=feats, orders=cfg["orders"],
+                hidden=cfg["hidden"], activation=cfg["activation"], dtype=cfg["dtype"], meta=meta, **past)
             model.load_state_dict(entry["state_dict"])
             _check_values(path, i, entry["state_dict"], cfg)
             n = system.state_dim if system is not None else meta.get("state_dim")

@@ -86,7 +86,7 @@ class ReplayDataModule(L.LightningDataModule):
                     trajectories: np.ndarray | None = None, **kwargs: Any) -> ReplayDataModule:
         """One barrier's rows (optionally of some trajectory ids); ``jet`` (``HOCBF.jet``) adds the nominal parts."""
         rows = buffer.rows(barrier, trajectories)
-        data = {k: rows[k] for k in ("x", "t", "u", "u_lower", "targets")}
+        data = {k: rows[k] for k in ("x", "t", "u", "u_lower", "targets", "history") if k in rows}
         if jet is not None:
             data.update(nominal_columns(jet(rows["x"], rows["t"])))
         kwargs.setdefault("groups", rows["trajectory"].numpy())

@@ -26,7 +26,8 @@ def corrected_derivatives(model: nn.Module, batch: dict[str, Tensor]) -> Tensor:
     B, r = targets.shape
     t = batch.get("t")
     t = torch.zeros(B, dtype=x.dtype, device=x.device) if t is None else t
-    out = model(x, t)
+    history = batch.get("history")
+    out = model(x, t) if history is None else model(x, t, history)
     delta, sigma = (out.delta, out.sigma) if hasattr(out, "delta") else out
     if delta.shape != (B, r) or sigma.shape != u.shape:
         raise ShapeError(f"the residual model returned delta {tuple(delta.shape)} and sigma {tuple(sigma.shape)}; "

@@ -11,7 +11,10 @@ exchangeable. A per-row quantile (``scope="row"``) is smaller but its rows are c
 With ``n`` held-out scores the rank ``k = ⌈(n+1)q⌉`` exists only for ``n >= q/(1−q)`` (19 for
 ``q = 0.95``); below that the largest score is all there is, and it covers a new run with
 probability ``n/(n+1)`` only. `Calibration` reports that achieved level next to the nominal ``q``;
-``policy="warn"`` warns about the shortfall, ``"raise"`` refuses it.
+``policy="warn"`` warns about the shortfall, ``"raise"`` refuses it. It also reports the margin's empirical
+coverage on the held-out data, ``exceeded``: the fraction of all held-out rows (near the boundary or not)
+whose constraint error is larger than ``ε``. With noisy measurements the "measured" side of that error holds
+the differentiation's noise too, so ``exceeded`` counts rows where model error plus target noise pass ``ε``.
 """
 from __future__ import annotations
 
@@ -41,7 +44,8 @@ class CoverageWarning(UserWarning):
 class Calibration:
     """A conformal margin and what it rests on: ``n`` held-out scores (trajectories or rows by ``scope``,
     from ``rows`` rows), the ``nominal`` quantile ``q``, the rank ``k`` used and the ``achieved`` coverage
-    ``k/(n+1)`` (``>= nominal`` unless ``n`` is too small for ``q``)."""
+    ``k/(n+1)`` (``>= nominal`` unless ``n`` is too small for ``q``), and ``exceeded``: the fraction of all
+    ``heldout`` held-out rows whose constraint error exceeds the margin."""
 
     margin: float
     n: int
@@ -50,6 +54,8 @@ class Calibration:
     nominal: float
     rank: int
     achieved: float
+    exceeded: float = math.nan
+    heldout: int = 0
 
     @property
     def short(self) -> bool:
@@ -97,11 +103,12 @@ def measured_jet(h: Tensor, targets: Tensor, u_lower: Tensor | None, gain: Tenso
 
 @torch.no_grad()
 def constraint_errors(cbf: HOCBF, residual: ResidualModel | None, x: Tensor, t: Tensor, u: Tensor, h: Tensor,
-                      targets: Tensor, u_lower: Tensor | None = None) -> Tensor:
-    """``ψ_r^learned(x, u) − ψ_r^measured``: ``(N,)`` (positive: the model overestimates safety)."""
+                      targets: Tensor, u_lower: Tensor | None = None, history: Tensor | None = None) -> Tensor:
+    """``ψ_r^learned(x, u) − ψ_r^measured``: ``(N,)`` (positive: the model overestimates safety; ``history``:
+    the rows' past states and inputs, for a residual that takes them)."""
     jet = cbf.jet(x, t)
     if residual is not None:
-        rem = residual(x, t)
+        rem = residual(x, t) if history is None else residual(x, t, history)
         jet = jet.corrected(rem.delta, rem.sigma)
     measured = measured_jet(h, targets, u_lower, jet.gain)
     return constraint_value(cbf, jet, u, x) - constraint_value(cbf, measured, u, x)
@@ -161,7 +168,9 @@ def margin_calibration(cbf: HOCBF, residual: ResidualModel | None, rows: dict[st
     idx = torch.argsort(h.abs())[:k]
     pick = {name: rows[name][idx] for name in ("x", "t", "u", "h", "targets")}
     u_lower = rows["u_lower"][idx] if "u_lower" in rows else None
-    errors = constraint_errors(cbf, residual, pick["x"], pick["t"], pick["u"], pick["h"], pick["targets"], u_lower)
+    past = rows.get("history")
+    errors = constraint_errors(cbf, residual, pick["x"], pick["t"], pick["u"], pick["h"], pick["targets"], u_lower,
+                               None if past is None else past[idx])
     if scope == "trajectory":
         if "trajectory" not in rows:
             raise ConfigError("margin scope 'trajectory' needs a trajectory column in the calibration rows")
@@ -175,4 +184,7 @@ def margin_calibration(cbf: HOCBF, residual: ResidualModel | None, rows: dict[st
     what = f"conformal margin of {cbf.barrier.name} ({scope} scores)"
     eps = max(0.0, conformal_quantile(errors, quantile, policy, what))
     rank, achieved = conformal_rank(errors.numel(), quantile)
-    return Calibration(eps, int(errors.numel()), int(k), scope, float(quantile), rank, achieved)
+    every = constraint_errors(cbf, residual, rows["x"], rows["t"], rows["u"], h, rows["targets"], rows.get("u_lower"),
+                              past)
+    exceeded = float((every > eps).double().mean())
+    return Calibration(eps, int(errors.numel()), int(k), scope, float(quantile), rank, achieved, exceeded, n)

@@ -98,15 +98,17 @@ class MLPResidual(ResidualModel):
         scale[self.corrected_orders] = self.out_scale
         return scale
 
-    def featurize(self, x: Tensor, t: Tensor) -> Tensor:
-        """``features(x, t)``: ``(B, d)`` (the raw state when there are no features)."""
+    def featurize(self, x: Tensor, t: Tensor, history: Tensor | None = None) -> Tensor:
+        """``features(x, t)``: ``(B, d)`` (the raw state when there are no features; ``history`` is unused)."""
         return self.features(x, t) if self.features is not None else x
 
     @torch.no_grad()
-    def set_standardization(self, x: Tensor, t: Tensor, u: Tensor, residual: Tensor) -> None:
+    def set_standardization(self, x: Tensor, t: Tensor, u: Tensor, residual: Tensor,
+                            history: Tensor | None = None) -> None:
         """Input and output scales from data: ``x: (N, n)``, ``t: (N,)``, ``u: (N, m)``,
-        ``residual: (N, r)`` = measured minus nominal ``h^(1..r)`` (the top one at ``u``)."""
-        z = self.featurize(x, t).to(torch.float64)
+        ``residual: (N, r)`` = measured minus nominal ``h^(1..r)`` (the top one at ``u``), ``history``
+        the rows' past states and inputs (`hocbf.learning.history.HistoryResidual`)."""
+        z = self.featurize(x, t, history).to(torch.float64)
         std = z.std(0) if len(z) > 1 else torch.ones(z.shape[1], dtype=torch.float64)
         self.in_mean.copy_(z.mean(0))
         self.in_std.copy_(torch.where(std > 1e-8 * (1 + z.abs().mean(0)), std, torch.ones_like(std)))
@@ -119,9 +121,9 @@ class MLPResidual(ResidualModel):
         u_rms = u.to(torch.float64).pow(2).mean(0).sqrt()
         self.sigma_scale.copy_(scale[-1] / torch.where(u_rms > 1e-8, u_rms, torch.ones_like(u_rms)))
 
-    def forward(self, x: Tensor, t: Tensor) -> Remainder:
+    def forward(self, x: Tensor, t: Tensor, history: Tensor | None = None) -> Remainder:
         """The remainder at ``x: (B, n)``, ``t: (B,)``: ``delta (B, r)``, ``sigma (B, m)``, ``margin (B,)``/``None``."""
-        z = (self.featurize(x, t).to(self.in_mean.dtype) - self.in_mean) / self.in_std
+        z = (self.featurize(x, t, history).to(self.in_mean.dtype) - self.in_mean) / self.in_std
         o = self.net(z.to(DTYPES[self.dtype_name])).to(x.dtype)
         d = self.out_mean.to(x.dtype) + self.out_scale.to(x.dtype) * o[:, : self.n_delta]
         sigma = self.sigma_scale.to(x.dtype) * o[:, self.n_delta :]

@@ -32,8 +32,10 @@ from hocbf.system import System
 from .buffer import ReplayBuffer
 from .exploration import ExplorationNoise
 from .margin import POLICIES, SCOPES, margin_calibration
+from .history import HistoryResidual
 from .mlp import ACTIVATIONS, DTYPES, MLPResidual
-from .targets import METHODS, Differentiator, differentiate
+from .noise import barrier_noise, declared_noise
+from .targets import AUTO, METHODS, Differentiator, differentiate
 
 MARGINS = ("conformal", "off")
 
@@ -47,10 +49,12 @@ class TrainConfig:
     the whole buffer (more on a small buffer, to make at least ``min_steps`` optimizer steps),
     ``batch_size``, Adam (``lr``, ``weight_decay``) with a cosine decay to
     ``lr·min_lr_ratio``. Targets: ``diff_method`` (``"central"``/``"savgol"``), ``diff_step``,
-    ``diff_window``, ``diff_degree``. Margin: ``"conformal"`` (calibrated at ``margin_quantile`` on
+    ``diff_window`` (savgol half-width, or ``"auto"``, the default: chosen from the noise level),
+    ``diff_degree``. Margin: ``"conformal"`` (calibrated at ``margin_quantile`` on
     the ``margin_near`` fraction of held-out rows nearest the boundary, per trajectory or per row by
     ``margin_scope``) or ``"off"`` (the paper);
-    ``calib_fraction`` of the trajectories are held out for it and for the RMSE. Lightning:
+    ``calib_fraction`` of the trajectories are held out for it and for the RMSE. ``history = k > 0``: the
+    residual also takes the last ``k`` measured states and inputs (`HistoryResidual`). Lightning:
     ``accelerator`` (``"cpu"``, ``"auto"``, …), ``devices``, ``strategy``, ``progress`` (bar);
     ``num_threads`` torch threads while training (``None``: leave as is).
     """
@@ -78,8 +82,9 @@ class TrainConfig:
     calib_fraction: float = 0.25
     diff_method: str = "central"
     diff_step: int = 1
-    diff_window: int | None = None
+    diff_window: int | str | None = AUTO
     diff_degree: int | None = None
+    history: int = 0
     capacity: int = 1_000_000
     seed: int = 0
     accelerator: str = "cpu"
@@ -95,6 +100,9 @@ class TrainConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value < 1:
                 raise ConfigError(f"TrainConfig.{name} must be an integer >= 1, got {value!r}")
+        if isinstance(self.history, bool) or not isinstance(self.history, int) or self.history < 0:
+            raise ConfigError(f"[train] history (TrainConfig.history) must be an integer >= 0 (the past measured "
+                              f"states and inputs the residual takes), got {self.history!r}")
         if self.rounds > self.trajectories:
             raise ConfigError(f"TrainConfig.rounds ({self.rounds}) cannot exceed trajectories ({self.trajectories})")
         for name in ("dt", "lr"):
@@ -141,7 +149,10 @@ class TrainResult:
     the replay ``buffer``, wall ``seconds``, per-barrier held-out ``rmse`` of ``h^(r)`` (``"learned"``
     and ``"nominal"`` against the measured targets, and ``"rows"``), the applied ``margins``, the
     held-out ``calibration`` trajectory ids, and per barrier the margin's ``coverage``
-    (`Calibration.to_dict`: held-out ``n``, ``nominal`` and ``achieved`` coverage; ``None`` when the margin is off)."""
+    (`Calibration.to_dict`: held-out ``n``, ``nominal`` and ``achieved`` coverage, the ``exceeded`` fraction of
+    held-out rows; ``None`` when the margin is off); ``windows`` per barrier the differentiation half-width of each
+    round (chosen from the noise level with ``diff_window = "auto"``) and ``noise_std`` the noise std of ``h`` it
+    used (declared by the plant, or estimated; NaN with a fixed window)."""
 
     residuals: list[MLPResidual]
     buffer: ReplayBuffer
@@ -151,6 +162,8 @@ class TrainResult:
     config: TrainConfig = field(default_factory=TrainConfig)
     calibration: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     coverage: list[dict[str, Any] | None] = field(default_factory=list)
+    windows: list[list[int]] = field(default_factory=list)
+    noise_std: list[float] = field(default_factory=list)
 
     @property
     def residual_rmse(self) -> float:
@@ -206,7 +219,7 @@ def residual_targets(cbf: HOCBF, rows: dict[str, Tensor]) -> tuple[dict[str, Ten
 
     with torch.no_grad():
         nominal = nominal_columns(cbf.jet(rows["x"], rows["t"]))
-    data = {k: rows[k] for k in ("x", "t", "u", "u_lower", "targets")} | nominal
+    data = {k: rows[k] for k in ("x", "t", "u", "u_lower", "targets", "history") if k in rows} | nominal
     paired = torch.cat([data["u_lower"], data["u"][:, None]], dim=1)  # (N, r, m)
     residual = data["targets"] - data["nominal"] - (data["gain"][:, None] * paired).sum(-1)
     return data, residual
@@ -223,7 +236,7 @@ def fit_residual(model: MLPResidual, cbf: HOCBF, rows: dict[str, Tensor], config
 
     data, residual = residual_targets(cbf, rows)
     if standardize:
-        model.set_standardization(data["x"], data["t"], data["u"], residual)
+        model.set_standardization(data["x"], data["t"], data["u"], residual, data.get("history"))
     dm = ReplayDataModule(data, batch_size=config.batch_size, val_fraction=0.0, seed=seed)
     learner = ResidualLearner(model, lr=config.lr, weight_decay=config.weight_decay, min_lr_ratio=config.min_lr_ratio)
     batches = math.ceil(len(data["x"]) / config.batch_size)
@@ -247,11 +260,14 @@ def heldout_rmse(cbf: HOCBF, model: MLPResidual, rows: dict[str, Tensor]) -> dic
 
 
 def new_residual(cbf: HOCBF, config: TrainConfig, seed: int) -> MLPResidual:
-    """A fresh `MLPResidual` for ``cbf``, initialized from ``seed`` (the global RNG is left alone)."""
+    """A fresh `MLPResidual` for ``cbf`` (a `HistoryResidual` with ``config.history > 0``), initialized from
+    ``seed`` (the global RNG is left alone)."""
+    settings = dict(orders=config.orders, hidden=config.hidden, activation=config.activation, dtype=config.dtype)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
-        return MLPResidual.for_hocbf(cbf, orders=config.orders, hidden=config.hidden, activation=config.activation,
-                                     dtype=config.dtype)
+        if config.history > 0:
+            return HistoryResidual.for_hocbf(cbf, history=config.history, **settings)
+        return MLPResidual.for_hocbf(cbf, **settings)
 
 
 def split_counts(total: int, parts: int) -> list[int]:
@@ -304,6 +320,9 @@ def train_residuals(real: System | Plant, nominal_filter: SafetyFilter, sample_s
     start = time.perf_counter()
     cbfs, diff = nominal_filter.cbfs, config.differentiator()
     counts = split_counts(config.trajectories, config.rounds)
+    state_noise = declared_noise(real) if diff.auto else None
+    windows: list[list[int]] = [[] for _ in cbfs]
+    sigmas = [math.nan] * len(cbfs)
     with training_context(config.num_threads, quiet=not config.progress):
         starts_gen = torch.Generator().manual_seed(config.seed)
         noise_gen = torch.Generator().manual_seed(config.seed + 1)
@@ -327,9 +346,13 @@ def train_residuals(real: System | Plant, nominal_filter: SafetyFilter, sample_s
                                     stop_on_goal=goal is not None, check_start=False)
             ids = buffer.new_trajectory_ids(n)
             for i, cbf in enumerate(cbfs):
+                sigma = None if state_noise is None else barrier_noise(cbf.barrier, traj.x, traj.t, traj.steps,
+                                                                       state_noise)
                 targets = differentiate(traj.h[..., i].numpy(), traj.t.numpy(), traj.u.numpy(), traj.steps.numpy(),
-                                        cbf.relative_degree, diff)
-                buffer.add_trajectory(traj, targets, i, ids)
+                                        cbf.relative_degree, diff, noise_std=sigma)
+                windows[i].append(targets.window)
+                sigmas[i] = targets.noise_std
+                buffer.add_trajectory(traj, targets, i, ids, history=config.history)
             train_ids = np.setdiff1d(buffer.trajectory_ids(), calib)
             for i, (cbf, model) in enumerate(zip(cbfs, models)):
                 rows = buffer.rows(i, train_ids)
@@ -343,4 +366,4 @@ def train_residuals(real: System | Plant, nominal_filter: SafetyFilter, sample_s
                               f"(fewer than {2 * diff.reach(max(c.relative_degree for c in cbfs)) + 1} samples)")
         rmse, margins = finish(cbfs, models, buffer, calib, config)
     return TrainResult(models, buffer, time.perf_counter() - start, rmse, margins, config, calib,
-                       [m.margin_calibration for m in models])
+                       [m.margin_calibration for m in models], windows, sigmas)

@@ -12,6 +12,7 @@ from torch import Tensor
 from ..barrier import Barrier
 from ..errors import ConfigError, ShapeError
 from ..qp import OPTIMAL
+from ..residual import observe_histories, start_histories
 from ..simulate import Policy, Recorder, Trajectory, barrier_names, barrier_values
 from .base import Plant
 
@@ -57,6 +58,7 @@ def simulate_plant(plant: Plant, policy: Policy, x0: Tensor, dt: float, steps: i
     ys[:, 0] = y
     hs_y = rec.hs.clone() if rec.hs is not None else None
     bad = torch.zeros(x0.shape[0], dtype=torch.bool)
+    start_histories(policy, y)
     active, T = rec.active, steps
     for k in range(steps + 1):
         rec.observe(k, x, t, barriers, goal, stop_on_goal)
@@ -71,6 +73,7 @@ def simulate_plant(plant: Plant, policy: Policy, x0: Tensor, dt: float, steps: i
             rec.infeasible += ((result.status != OPTIMAL) & active).long()
         else:
             u = policy(y, t)
+        observe_histories(policy, y, u)
         y_next = plant.step(u, dt)
         x_next = plant.state
         lost = active & ~(torch.isfinite(x_next).all(1) & torch.isfinite(y_next).all(1))

@@ -1,0 +1,91 @@
+"""History features ([train] history = k): the rows' past states and inputs, the rollout's memory, and a lag."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import hocbf
+from hocbf import HOCBF, BoxGoal, ConfigError, SafetyFilter, simulate
+from hocbf.learning import TrainConfig, train_residuals
+from hocbf.learning.history import HistoryResidual, history_rows
+from hocbf.plant import ModelPlant, simulate_plant
+from hocbf.plant.wrappers import ActuatorLag
+
+NOMINAL = hocbf.make_system("unicycle")
+BAR = hocbf.make_barrier("moving-circle", center=(-2, 0), velocity=(0.06, 0), radius=0.5)
+CBF = HOCBF.exponential(BAR, NOMINAL, K=[1, 6])
+CTRL = hocbf.make_controller("go-to-goal", system=NOMINAL, goal=(2.5, 2.5))
+
+
+def _starts(n: int, gen: torch.Generator) -> torch.Tensor:
+    p = -2.5 + torch.rand(n, 2, generator=gen, dtype=torch.float64)
+    return torch.cat([p, torch.atan2(2.5 - p[:, 1:], 2.5 - p[:, :1])], 1)
+
+
+def test_history_rows_pad_with_the_first_state_and_zero_inputs():
+    x = np.arange(2 * 5 * 3, dtype=float).reshape(2, 5, 3)
+    u = 100 + np.arange(2 * 4, dtype=float).reshape(2, 4, 1)
+    hist = history_rows(x, u, np.array([0, 1]), np.array([1, 3]), 2)
+    assert hist.shape == (2, 2, 4)
+    np.testing.assert_array_equal(hist[0, 0], [*x[0, 0], u[0, 0, 0]])  # step 1: x_0, u_0 …
+    np.testing.assert_array_equal(hist[0, 1], [*x[0, 0], 0.0])  # … then before the start: x_0 again, u = 0
+    np.testing.assert_array_equal(hist[1], [[*x[1, 2], u[1, 2, 0]], [*x[1, 1], u[1, 1, 0]]])  # newest first
+
+
+@pytest.mark.parametrize("plant", [True, False])
+def test_a_rollout_keeps_each_states_history(plant):
+    """The model's memory after a rollout is the history of its last step, per state (simulate and plants)."""
+    model = HistoryResidual.for_hocbf(CBF, history=3, hidden=(8,))
+    filt = SafetyFilter(NOMINAL, [CBF], CTRL, solver="closed-form", residuals=[model.without_margin()], fast=True)
+    x0 = _starts(4, torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        if plant:
+            traj = simulate_plant(ActuatorLag(ModelPlant(NOMINAL), 0.5), filt, x0, 0.2, 7, check_start=False)
+            traj = traj.measured()
+        else:
+            traj = simulate(NOMINAL, filt, x0, 0.2, 7, check_start=False)
+    want = history_rows(traj.x.numpy(), traj.u.numpy(), np.arange(4), np.full(4, 7), 3)
+    np.testing.assert_allclose(model._memory.numpy(), want, atol=0)
+    z = model.featurize(traj.x[:, -1], traj.t[-1].expand(4))
+    assert z.shape == (4, model.in_dim) and model.in_dim == 4 + 3 * (3 + 1)
+
+
+def _train(history: int):
+    plant = ActuatorLag(ModelPlant(NOMINAL), 0.6)
+    filt = SafetyFilter(NOMINAL, [CBF], CTRL, solver="closed-form", fast=True)
+    cfg = TrainConfig(trajectories=12, rounds=1, steps=150, hidden=(32, 32), epochs=20, min_steps=400,
+                      history=history, seed=0, margin_policy="warn")
+    with pytest.warns(UserWarning):
+        return train_residuals(plant, filt, _starts, cfg, goal=BoxGoal((2.5, 2.5), 0.25))
+
+
+def test_history_learns_an_actuator_lag_better():
+    """Lag τ = 0.6 s: the remainder depends on the lagged input; 2 past steps cut the held-out RMSE 4x
+    (measured 0.0117 without history, 0.0030 with 2 steps, against 0.026 for the nominal model)."""
+    plain, past = _train(0), _train(2)
+    assert isinstance(past.residuals[0], HistoryResidual) and past.buffer.rows(0)["history"].shape[1:] == (2, 4)
+    assert plain.rmse[0]["nominal"] == pytest.approx(past.rmse[0]["nominal"])  # the same rollouts
+    assert past.rmse[0]["learned"] < 0.5 * plain.rmse[0]["learned"] < 0.5 * plain.rmse[0]["nominal"]
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5, True, "2"])
+def test_history_must_be_a_count(bad):
+    with pytest.raises(ConfigError, match=r"\[train\] history.*integer >= 0"):
+        TrainConfig(history=bad)
+
+
+def test_fast_filter_runs_a_history_residual_in_torch_and_checkpoints_keep_it(tmp_path):
+    from hocbf.learning import load_residuals, save_residuals
+
+    model = HistoryResidual.for_hocbf(CBF, history=2, hidden=(8,))
+    filt = SafetyFilter(NOMINAL, [CBF], CTRL, solver="closed-form", residuals=[model], fast=True)
+    x, t = torch.tensor([[-2.0, -2.0, 0.7]], dtype=torch.float64), torch.zeros(1, dtype=torch.float64)
+    filt.filter(x, t)
+    if hasattr(filt, "describe"):
+        assert "learned residual in torch (residual HistoryResidual" in filt.describe()
+    back = load_residuals(save_residuals(tmp_path / "h.pt", [model]), [CBF])[0]
+    assert isinstance(back, HistoryResidual) and back.history == 2
+    past = torch.randn(1, 2, 4, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    assert torch.equal(back(x, t, past).delta, model(x, t, past).delta)
+    assert not torch.equal(model(x, t, past).delta, model(x, t).delta)  # the history enters the remainder
