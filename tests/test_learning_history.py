@@ -69,7 +69,7 @@ def test_history_learns_an_actuator_lag_better():
     assert past.rmse[0]["learned"] < 0.5 * plain.rmse[0]["learned"] < 0.5 * plain.rmse[0]["nominal"]
 
 
-@pytest.mark.parametrize("bad", [-1, 1.5, True, "2"])
+@pytest.mark.parametrize("bad", [-1, 1.5, True, "2", -2.0])
 def test_history_must_be_a_count(bad):
     with pytest.raises(ConfigError, match=r"\[train\] history.*integer >= 0"):
         TrainConfig(history=bad)
@@ -89,3 +89,20 @@ def test_fast_filter_runs_a_history_residual_in_torch_and_checkpoints_keep_it(tm
     past = torch.randn(1, 2, 4, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     assert torch.equal(back(x, t, past).delta, model(x, t, past).delta)
     assert not torch.equal(model(x, t, past).delta, model(x, t).delta)  # the history enters the remainder
+
+
+@pytest.mark.parametrize("bad", ["-1", "1.5"])
+def test_a_study_names_its_file_and_train_history(tmp_path, bad):
+    from pathlib import Path
+
+    from hocbf.study import load_study
+    from hocbf.study.methods import ALL_ORDERS
+    from hocbf.study.scene import build_scene
+    from hocbf.study.training import train_config
+
+    text = (Path(__file__).parents[1] / "studies" / "noise-sweep.toml").read_text()
+    path = tmp_path / "lagged.toml"
+    path.write_text(text.replace("rounds = 2\n", f"rounds = 2\nhistory = {bad}\n"))
+    with pytest.raises(ConfigError, match=rf"lagged.toml.*history.*(integer >= 0|must be int).*got {bad}"):
+        config = load_study(path)
+        train_config(build_scene(config, config.cells[0]), ALL_ORDERS)

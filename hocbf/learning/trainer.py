@@ -100,9 +100,11 @@ class TrainConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value < 1:
                 raise ConfigError(f"TrainConfig.{name} must be an integer >= 1, got {value!r}")
-        if isinstance(self.history, bool) or not isinstance(self.history, int) or self.history < 0:
+        past = self.history
+        if isinstance(past, bool) or not isinstance(past, (int, float)) or int(past) != past or past < 0:
             raise ConfigError(f"[train] history (TrainConfig.history) must be an integer >= 0 (the past measured "
-                              f"states and inputs the residual takes), got {self.history!r}")
+                              f"states and inputs the residual takes), got {past!r}")
+        self.history = int(past)
         if self.rounds > self.trajectories:
             raise ConfigError(f"TrainConfig.rounds ({self.rounds}) cannot exceed trajectories ({self.trajectories})")
         for name in ("dt", "lr"):
