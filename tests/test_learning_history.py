@@ -106,3 +106,11 @@ def test_a_study_names_its_file_and_train_history(tmp_path, bad):
     with pytest.raises(ConfigError, match=rf"lagged.toml.*history.*(integer >= 0|must be int).*got {bad}"):
         config = load_study(path)
         train_config(build_scene(config, config.cells[0]), ALL_ORDERS)
+
+
+def test_history_rows_of_a_log_restart_at_each_run():
+    x = np.arange(6 * 2, dtype=float).reshape(1, 6, 2)
+    u = 10 + np.arange(6, dtype=float).reshape(1, 6, 1)  # two runs: rows 0-2 and 3-5
+    hist = history_rows(x, u, np.zeros(2, dtype=int), np.array([2, 4]), 2, start=np.array([0, 3]))
+    np.testing.assert_array_equal(hist[0], [[*x[0, 1], 11.0], [*x[0, 0], 10.0]])
+    np.testing.assert_array_equal(hist[1], [[*x[0, 3], 13.0], [*x[0, 3], 0.0]])  # not back into run 0

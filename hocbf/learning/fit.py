@@ -27,6 +27,7 @@ from hocbf.system import System
 
 from .buffer import ReplayBuffer
 from .checkpoint import save_residuals
+from .history import history_rows
 from .targets import Targets, differentiate
 from .trainer import TrainConfig, finish, fit_residual, new_residual, training_context
 
@@ -189,7 +190,11 @@ def log_buffer(log: Log, cbfs: Sequence[HOCBF], config: TrainConfig, segments: i
         if len(first) == 1:  # one recording: contiguous segments stand in for runs
             group = np.minimum(targets.step * segments // max(1, int(lengths[0])), segments - 1)
         where = first[targets.state] + targets.step
-        buffer.add(log.x[where], log.t[where], targets.u, targets.derivs, targets.h, i, group, targets.u_lower)
+        past = None
+        if config.history > 0:  # the run's last states and inputs; before its first row: at rest
+            past = history_rows(log.x[None], log.u[None], np.zeros_like(where), where, config.history,
+                                first[targets.state])
+        buffer.add(log.x[where], log.t[where], targets.u, targets.derivs, targets.h, i, group, targets.u_lower, past)
     return buffer
 
 

@@ -20,14 +20,17 @@ from torch import Tensor
 
 from hocbf.errors import ConfigError, ShapeError
 
-from .mlp import MLPResidual
+from .mlp import MLPResidual, hocbf_meta
 
 
-def history_rows(x: np.ndarray, u: np.ndarray, state: np.ndarray, step: np.ndarray, k: int) -> np.ndarray:
-    """The history ``(N, k, n + m)`` of rows ``(state, step)`` of rollouts ``x: (B, T+1, n)``, ``u: (B, T, m)``."""
+def history_rows(x: np.ndarray, u: np.ndarray, state: np.ndarray, step: np.ndarray, k: int,
+                 start: np.ndarray | None = None) -> np.ndarray:
+    """The history ``(N, k, n + m)`` of rows ``(state, step)`` of rollouts ``x: (B, T+1, n)``, ``u: (B, T, m)``;
+    ``start: (N,)`` the step each row's run begins at (default 0: one rollout per ``state``; a log's runs differ)."""
+    first = np.zeros_like(step) if start is None else np.asarray(start)
     back = step[:, None] - 1 - np.arange(k)[None, :]  # (N, k): the steps j−1 … j−k
-    before = back < 0
-    idx = np.maximum(back, 0)
+    before = back < first[:, None]
+    idx = np.maximum(back, first[:, None])
     xs = x[state[:, None], idx]
     us = np.where(before[..., None], 0.0, u[state[:, None], np.minimum(idx, u.shape[1] - 1)])
     return np.concatenate([xs, us], axis=-1)
@@ -61,16 +64,15 @@ class HistoryResidual(MLPResidual):
         self._memory: Tensor | None = None
 
     @classmethod
-    def for_hocbf(cls, cbf: Any, *, history: int = 1, **kwargs: Any) -> HistoryResidual:  # type: ignore[override]
-        """A history network for ``cbf`` (its barrier on the nominal system), with the default features of ``x``."""
+    def for_hocbf(cls, cbf: Any, *, history: int = 1, features: Any = None,  # type: ignore[override]
+                  **kwargs: Any) -> HistoryResidual:
+        """A history network for ``cbf`` (its barrier on the nominal system), `default_features` of ``x`` unless
+        given; ``kwargs`` as `MLPResidual` (``orders``, ``hidden``, …)."""
         from .features import default_features
 
-        features = kwargs.pop("features", None) or default_features(cbf.system, cbf.barrier)
-        model = MLPResidual.for_hocbf(cbf, features=features, **kwargs)
-        out = cls(cbf.relative_degree, cbf.system.control_dim, history=history, state_dim=cbf.system.state_dim,
-                  features=features, orders=model.orders, hidden=model.hidden, activation=model.activation,
-                  dtype=model.dtype_name, meta=model.meta)
-        return out
+        features = features if features is not None else default_features(cbf.system, cbf.barrier)
+        return cls(cbf.relative_degree, cbf.system.control_dim, history=history, state_dim=cbf.system.state_dim,
+                   features=features, meta=hocbf_meta(cbf), **kwargs)
 
     def featurize(self, x: Tensor, t: Tensor, history: Tensor | None = None) -> Tensor:
         """``(B, d + k(n + m))``: the features of ``x``, ``x − x_{j−i}`` and ``u_{j−i}`` (see the module)."""

@@ -19,6 +19,12 @@ ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "softplus": nn.Softplus, "silu"
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 
+def hocbf_meta(cbf: HOCBF) -> dict[str, Any]:
+    """The facts a checkpoint keeps about the HOCBF a residual was made for (system, barrier, chain)."""
+    return {"system": cbf.system.name, "params": cbf.system.params, "state_dim": cbf.system.state_dim,
+            "barrier": cbf.barrier.name, "barrier_repr": repr(cbf.barrier), "K": cbf.K, "c": cbf.c}
+
+
 class MLPResidual(ResidualModel):
     """``(x, t) → Remainder``: ``Δ_1 … Δ_r`` (``orders="all"``) or ``Δ_r`` only (``"top"``) and ``Σ_r: (B, m)``.
 
@@ -81,10 +87,8 @@ class MLPResidual(ResidualModel):
                   features: Features | None = None, **kwargs: Any) -> MLPResidual:
         """A network for ``cbf`` (its barrier on the nominal system), with `default_features` unless given."""
         features = features if features is not None else default_features(cbf.system, cbf.barrier)
-        meta = {"system": cbf.system.name, "params": cbf.system.params, "state_dim": cbf.system.state_dim,
-                "barrier": cbf.barrier.name, "barrier_repr": repr(cbf.barrier), "K": cbf.K, "c": cbf.c}
         return cls(cbf.relative_degree, cbf.system.control_dim, features=features, orders=orders, hidden=hidden,
-                   meta=meta, **kwargs)
+                   meta=hocbf_meta(cbf), **kwargs)
 
     @property
     def corrected_orders(self) -> list[int]:

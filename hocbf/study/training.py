@@ -83,12 +83,12 @@ ACCELERATORS = ("cpu", "gpu", "cuda", "mps", "tpu", "hpu", "auto")
 def _check_memory(cfg: Any, scene: Scene) -> None:
     """Refuse a ``[train]`` whose buffer or network would not fit this machine's memory (before allocating)."""
     n, m, r = scene.nominal.state_dim, scene.nominal.control_dim, max(c.relative_degree for c in scene.cbfs)
-    rows = min(cfg.trajectories * cfg.steps, cfg.capacity)
-    refuse_huge(scene.config, rows * (2 * n + m + 2 * r + 4) * 8 * len(scene.cbfs),
+    rows, past = min(cfg.trajectories * cfg.steps, cfg.capacity), getattr(cfg, "history", 0) * (n + m)
+    refuse_huge(scene.config, rows * (2 * n + m + 2 * r + 4 + past) * 8 * len(scene.cbfs),
                 {"train.trajectories": cfg.trajectories,
                  ("train.steps" if "steps" in scene.config.train else "integration.steps"): cfg.steps},
                 "the training buffer")
-    widths = [n + 1, *cfg.hidden, (m + 1) * r]
+    widths = [n + 1 + past, *cfg.hidden, (m + 1) * r]
     weights = sum(a * b + b for a, b in zip(widths, widths[1:]))
     refuse_huge(scene.config, 4 * (4 * weights + 3 * cfg.batch_size * sum(widths)) * len(scene.cbfs),
                 {"train.hidden": 1}, "the residual networks (weights, gradients, Adam state, a batch)")
