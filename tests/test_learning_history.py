@@ -114,3 +114,21 @@ def test_history_rows_of_a_log_restart_at_each_run():
     hist = history_rows(x, u, np.zeros(2, dtype=int), np.array([2, 4]), 2, start=np.array([0, 3]))
     np.testing.assert_array_equal(hist[0], [[*x[0, 1], 11.0], [*x[0, 0], 10.0]])
     np.testing.assert_array_equal(hist[1], [[*x[0, 3], 13.0], [*x[0, 3], 0.0]])  # not back into run 0
+
+
+def test_a_logs_rows_carry_their_runs_history():
+    from hocbf.learning.fit import Log, log_buffer
+
+    rng = np.random.default_rng(0)
+    lengths = np.array([40, 30, 50])
+    run = np.repeat(np.arange(3), lengths)
+    t = np.concatenate([np.arange(n) * 0.1 for n in lengths])
+    log = Log(t, rng.normal(size=(len(run), 3)) + 2.0, rng.normal(size=(len(run), 1)), run)
+    rows = log_buffer(log, [CBF], TrainConfig(history=2, diff_window=3, diff_method="savgol")).rows(0)
+    first = np.r_[0, np.cumsum(lengths)[:-1]]
+    x, hist = rows["x"].numpy(), rows["history"].numpy()
+    where = np.array([int(np.flatnonzero((log.x == row).all(1))[0]) for row in x])
+    start = first[run[where]]
+    want = history_rows(log.x[None], log.u[None], np.zeros_like(where), where, 2, start)
+    np.testing.assert_array_equal(hist, want)
+    assert hist.shape == (len(x), 2, 4) and (where - start >= 3).all()  # a window of 3 reaches 3 rows back
