@@ -26,11 +26,12 @@ import numpy as np
 
 from hocbf.errors import ConfigError
 
+from .stencil import stencil_weights
+from .window import choose_window
+
 Method = Literal["central", "savgol"]
 METHODS = ("central", "savgol")
 AUTO = "auto"
-#: the widest half-width (in stencil points) `choose_window` tries
-MAX_WINDOW = 30
 
 
 @dataclass(frozen=True)
@@ -120,16 +121,6 @@ class Targets:
         return len(self.step)
 
 
-def stencil_weights(offsets: np.ndarray, r: int, degree: int) -> np.ndarray:
-    """Weights ``(..., r, P)`` that map samples at time ``offsets: (..., P)`` (from ``t_k``) to ``h^(1..r)(t_k)``."""
-    scale = np.abs(offsets).max(axis=-1, keepdims=True)  # conditioning: fit in τ/scale
-    tau = offsets / scale
-    q = np.arange(degree + 1)
-    V = tau[..., :, None] ** q / np.array([math.factorial(int(i)) for i in q])
-    coef = np.linalg.pinv(V)  # (..., degree+1, P): the fitted p^(q)(0)·scale^q
-    return coef[..., 1 : r + 1, :] / scale[..., None] ** np.arange(1, r + 1)[:, None]
-
-
 def control_weights(weights: np.ndarray, offsets: np.ndarray, edges: np.ndarray, r: int) -> np.ndarray:
     """How much each held control enters each order's estimate: ``(..., r, E-1)``.
 
@@ -166,8 +157,6 @@ def differentiate(h: np.ndarray, times: np.ndarray, u: np.ndarray, lengths: np.n
         raise ConfigError(f"relative degree must be >= 1, got {r}")
     sigma = math.nan
     if diff.auto:
-        from .window import choose_window
-
         window, sigma = choose_window(h, times, lengths, r, diff, noise_std)
         diff = diff.with_window(window)
     B, T1 = h.shape

@@ -10,12 +10,26 @@ is the declared noise when there is one, else `noise_level`. The chosen ``w`` mi
 from __future__ import annotations
 
 import math
+from typing import Protocol
 
 import numpy as np
 
 from hocbf.errors import ConfigError
 
-from .targets import MAX_WINDOW, Differentiator, stencil_weights
+from .stencil import stencil_weights
+
+#: the widest half-width (in stencil points) `choose_window` tries
+MAX_WINDOW = 30
+
+
+class Stencil(Protocol):
+    """What `choose_window` needs of a `hocbf.learning.targets.Differentiator`."""
+
+    step: int
+
+    def half_width(self, r: int) -> int: ...
+
+    def poly_degree(self, r: int, window: int | None = None) -> int: ...
 
 
 def noise_level(h: np.ndarray, lengths: np.ndarray, order: int) -> float:
@@ -58,7 +72,7 @@ def derivative_power(h: np.ndarray, lengths: np.ndarray, p: int, spacing: float,
     return max(float(np.mean(est**2)) - sigma**2 * float(np.sum(w**2)), 0.0)
 
 
-def predicted_errors(h: np.ndarray, lengths: np.ndarray, r: int, diff: Differentiator, spacing: float,
+def predicted_errors(h: np.ndarray, lengths: np.ndarray, r: int, diff: Stencil, spacing: float,
                      sigma: float, widths: np.ndarray) -> np.ndarray:
     """The predicted mean-squared error of ``h^(r)`` at each half-width of ``widths: (W,)``: ``(W,)``."""
     power: dict[int, float] = {}
@@ -74,13 +88,13 @@ def predicted_errors(h: np.ndarray, lengths: np.ndarray, r: int, diff: Different
     return np.asarray(out)
 
 
-def samples_needed(r: int, diff: Differentiator) -> int:
+def samples_needed(r: int, diff: Stencil) -> int:
     """The fewest samples a trajectory needs for ``window="auto"`` to estimate the bias of order ``r``."""
     degree = diff.poly_degree(r, MAX_WINDOW)
     return 2 * (2 * (degree + 2) + 2) * diff.step + 1
 
 
-def choose_window(h: np.ndarray, times: np.ndarray, lengths: np.ndarray, r: int, diff: Differentiator,
+def choose_window(h: np.ndarray, times: np.ndarray, lengths: np.ndarray, r: int, diff: Stencil,
                   noise_std: float | None = None) -> tuple[int, float]:
     """The half-width (stencil points) of least predicted error for ``h: (B, T+1)``, and the noise std used.
 
