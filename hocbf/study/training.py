@@ -24,7 +24,9 @@ SPAWNING = ("spawn", "fork", "notebook")
 class Trained:
     """The residuals of one training (one per barrier), its wall ``seconds``, held-out ``rmse`` and ``margin``
     (both averaged over barriers), and the margin's calibration: the fewest held-out scores ``margin_n``
-    over barriers, the ``coverage`` asked for and the least ``coverage_achieved`` (NaN without a margin)."""
+    over barriers, the ``coverage`` asked for and the least ``coverage_achieved`` (NaN without a margin), the
+    largest ``exceeded`` fraction of held-out rows whose constraint error passes the margin, and the widest
+    differentiation half-width ``diff_window`` of the last round (chosen from the noise level by default)."""
 
     residuals: list[ResidualModel]
     seconds: float
@@ -33,6 +35,8 @@ class Trained:
     margin_n: float = float("nan")
     coverage: float = float("nan")
     coverage_achieved: float = float("nan")
+    exceeded: float = float("nan")
+    diff_window: float = float("nan")
 
 
 def train_config(scene: Scene, training: Training) -> Any:
@@ -51,6 +55,8 @@ def train_config(scene: Scene, training: Training) -> Any:
                           f"hocbf.learning.TrainConfig: {', '.join(sorted(fields))}")
     settings.update(config.train)
     settings.update(train_changes(scene.cell))  # a sweep's train.<field> of this cell
+    if "diff_method" not in settings and _noisy(scene):
+        settings["diff_method"] = "savgol"  # noisy measurements: Savitzky-Golay, its window from the noise level
     settings.update(orders=training.orders, margin=training.margin)
     try:
         train_cfg = TrainConfig(**settings)
@@ -62,6 +68,14 @@ def train_config(scene: Scene, training: Training) -> Any:
     return train_cfg
 
 
+def _noisy(scene: Scene) -> bool:
+    """Whether the scene's plant declares measurement noise."""
+    from ..learning.noise import declared_noise
+
+    std = declared_noise(scene.plant)
+    return std is not None and bool((std > 0).any())
+
+
 #: Lightning's accelerator names (whether this machine has one is not checked: a Ray cluster's nodes may)
 ACCELERATORS = ("cpu", "gpu", "cuda", "mps", "tpu", "hpu", "auto")
 
@@ -69,12 +83,12 @@ ACCELERATORS = ("cpu", "gpu", "cuda", "mps", "tpu", "hpu", "auto")
 def _check_memory(cfg: Any, scene: Scene) -> None:
     """Refuse a ``[train]`` whose buffer or network would not fit this machine's memory (before allocating)."""
     n, m, r = scene.nominal.state_dim, scene.nominal.control_dim, max(c.relative_degree for c in scene.cbfs)
-    rows = min(cfg.trajectories * cfg.steps, cfg.capacity)
-    refuse_huge(scene.config, rows * (2 * n + m + 2 * r + 4) * 8 * len(scene.cbfs),
+    rows, past = min(cfg.trajectories * cfg.steps, cfg.capacity), getattr(cfg, "history", 0) * (n + m)
+    refuse_huge(scene.config, rows * (2 * n + m + 2 * r + 4 + past) * 8 * len(scene.cbfs),
                 {"train.trajectories": cfg.trajectories,
                  ("train.steps" if "steps" in scene.config.train else "integration.steps"): cfg.steps},
                 "the training buffer")
-    widths = [n + 1, *cfg.hidden, (m + 1) * r]
+    widths = [n + 1 + past, *cfg.hidden, (m + 1) * r]
     weights = sum(a * b + b for a, b in zip(widths, widths[1:]))
     refuse_huge(scene.config, 4 * (4 * weights + 3 * cfg.batch_size * sum(widths)) * len(scene.cbfs),
                 {"train.hidden": 1}, "the residual networks (weights, gradients, Adam state, a batch)")
@@ -136,10 +150,13 @@ def train(scene: Scene, training: Training) -> Trained:
     seconds = float(getattr(result, "seconds", time.perf_counter() - start))
     calibrations = [c for c in getattr(result, "coverage", []) if c]
     nan = float("nan")
+    last = [w[-1] for w in getattr(result, "windows", []) if w]
     return Trained(list(result.residuals), seconds, _mean_rmse(result.rmse), _mean(result.margins),
                    min((float(c["n"]) for c in calibrations), default=nan),
                    max((float(c["nominal"]) for c in calibrations), default=nan),
-                   min((float(c["achieved"]) for c in calibrations), default=nan))
+                   min((float(c["achieved"]) for c in calibrations), default=nan),
+                   max((float(c.get("exceeded", nan)) for c in calibrations), default=nan),
+                   float(max(last)) if last else nan)
 
 
 def _mean(values: Any) -> float:
