@@ -3,11 +3,14 @@
 Each benchmark records ``extra_info``: ``states`` (state-steps per call), ``baseline`` (True for the
 group's reference), and a ``target`` (``max_us_per_state`` or ``min_rate``). The JSON gets, per
 benchmark, ``us_per_state``, ``rate`` (state-steps/s), ``speedup`` (baseline median / its median)
-and ``target_met``; the terminal shows the same table.
+and ``target_met``; the terminal shows the same table. ``machine_info`` gets the load average at the start and the
+end of the run, torch's version and threads, and the C compiler (docs/make_performance.py prints them).
 """
 from __future__ import annotations
 
 import os
+import shutil
+import subprocess
 import sys
 
 os.environ.setdefault("JAX_ENABLE_X64", "1")  # cbfpy's recommended CPU settings, before jax is imported
@@ -21,6 +24,25 @@ sys.path.insert(0, os.path.dirname(__file__))
 torch.set_num_threads(1)
 
 _rows: list[dict] = []
+_LOAD_START = os.getloadavg()
+
+
+def _compiler() -> str:
+    """The first line of ``$HOCBF_CC --version`` (or cc's, gcc's), or "none"."""
+    cc = os.environ.get("HOCBF_CC") or shutil.which("cc") or shutil.which("gcc")
+    if not cc:
+        return "none"
+    try:
+        out = subprocess.run([cc, "--version"], capture_output=True, text=True, timeout=10).stdout
+    except (OSError, subprocess.SubprocessError):
+        return cc
+    return out.splitlines()[0] if out else cc
+
+
+def pytest_benchmark_update_machine_info(config, machine_info):
+    """The load average (start and end), torch and the C compiler: what a reader needs to judge the figures."""
+    machine_info.update({"load_start": list(_LOAD_START), "load_end": list(os.getloadavg()),
+                         "torch": torch.__version__, "torch_threads": torch.get_num_threads(), "cc": _compiler()})
 
 
 def _summaries(benchmarks) -> list[dict]:

@@ -1,6 +1,7 @@
 """The output folder of a study run: results table (CSV + Parquet), manifest, trajectories, all written atomically.
 
-    OUT/study.json                 what ran: study name, source, fingerprint, the (quick-merged) TOML
+    OUT/study.json                 what ran: study name, source, fingerprint, the (quick-merged) TOML, and what
+                                   the run cost (``cost``: wall and CPU time, peak memory, load average)
     OUT/results.csv, .parquet      one row per (cell, method), rewritten after each cell
     OUT/trajectories/cell-NNN.npz  the rollouts of cell NNN per method (for `hocbf plot`)
     OUT/figures/                   written by `hocbf plot` (listed in the manifest's ``figures``)
@@ -12,7 +13,9 @@ import contextlib
 import io
 import json
 import os
+import resource
 import tempfile
+import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -109,6 +112,28 @@ def record_figures(out: Path, paths: Sequence[Path]) -> None:
     rel = {Path(p).resolve().relative_to(Path(out).resolve()).as_posix() for p in paths}
     old = manifest.get("figures")
     _dump_manifest(out, {**manifest, "figures": sorted(rel | set(old if isinstance(old, list) else []))})
+
+
+class RunCost:
+    """The cost of one `hocbf run`, started at construction: `record` adds it to the manifest's ``cost``."""
+
+    def __init__(self) -> None:
+        self.wall, self.cpu, self.load = time.perf_counter(), _cpu_seconds(), os.getloadavg()
+
+    def record(self, out: Path, cells: int, resumed: bool) -> None:
+        """``cost``: wall and CPU seconds (this process and its finished workers), peak RSS (MiB, the largest
+        process), the 1/5/15-min load average at start and end, the cells run (``resumed``: others were kept)."""
+        usage = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
+        cost = {"wall_s": time.perf_counter() - self.wall, "cpu_s": _cpu_seconds() - self.cpu,
+                "peak_rss_mib": max(u.ru_maxrss for u in usage) / 1024, "load_start": list(self.load),
+                "load_end": list(os.getloadavg()), "cpus": os.cpu_count(), "cells": cells, "resumed": resumed}
+        _dump_manifest(out, {**(read_manifest(out) or {}), "cost": cost})
+
+
+def _cpu_seconds() -> float:
+    """User + system CPU seconds of this process and of its children that have finished."""
+    return sum(u.ru_utime + u.ru_stime for u in (resource.getrusage(resource.RUSAGE_SELF),
+                                                 resource.getrusage(resource.RUSAGE_CHILDREN)))
 
 
 def read_manifest(out: Path) -> dict[str, Any] | None:

@@ -282,6 +282,7 @@ class Study:
                               f"{self.default_out()}")
         out = Path(out) if out is not None else self.default_out()
         results.prepare_folder(out)
+        cost = results.RunCost()
         with folder.locked(out), graceful_stop() as stop:
             done = self._prepare(out, resume, overwrite)
             todo = [c for c in self.cells if c.name not in done]
@@ -304,6 +305,7 @@ class Study:
                 bar.close()
             if stop.is_set():
                 raise KeyboardInterrupt
+            cost.record(out, cells=len(todo), resumed=len(todo) < len(self.cells))
         return self._table(done)
 
     def _prepare(self, out: Path, resume: bool, overwrite: bool) -> dict[str, list[dict[str, Any]]]:
