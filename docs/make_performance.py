@@ -122,24 +122,33 @@ def rows_of(data: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
+def short(name: str) -> str:
+    """A benchmark's name without its ``test_`` prefix, markdown-safe."""
+    return cell(name[5:] if name.startswith("test_") else name)
+
+
 def groups_block(data: dict[str, Any]) -> str:
-    """A heading, its description and a table per group, groups in `group_order`, fastest first."""
+    """A heading, its description and a table per group, groups in `group_order`, fastest first. A group of
+    one-state calls has no per-state columns (its median is the time per state)."""
     by_group: dict[str, list[dict[str, Any]]] = {}
     for row in rows_of(data):
         by_group.setdefault(row["group"], []).append(row)
     out = []
     for group in sorted(by_group, key=group_order):
+        rows = sorted(by_group[group], key=lambda r: -(r["info"].get("rate") or 0))
+        per_state = any((r["info"].get("states") or 1) != 1 for r in rows)
         out += [f"#### `{group}`", ""]
         if describe_group(group):
             out += [describe_group(group), ""]
-        out += ["| benchmark | median | us / state | state-steps/s | speed-up | target | met | notes |",
-                "| --- | --- | --- | --- | --- | --- | --- | --- |"]
-        for r in sorted(by_group[group], key=lambda r: -(r["info"].get("rate") or 0)):
+        out += ["| benchmark | median | " + ("us / state | state-steps/s | " if per_state else "")
+                + "speed-up | target | met | notes |",
+                "| --- | --- | " + ("--- | --- | " if per_state else "") + "--- | --- | --- | --- |"]
+        for r in rows:
             info = r["info"]
             speed = "baseline" if info.get("baseline") else (f"{si(info['speedup'])}x" if info.get("speedup") else "-")
-            out.append(f"| `{cell(r['name'])}` | {seconds(r['median'])} | {si(info.get('us_per_state'))} | "
-                       f"{si(info.get('rate'))} | {speed} | {target_text(info.get('target'))} | "
-                       f"{met_text(info.get('target_met'))} | {notes(info)} |")
+            figures = f"{si(info.get('us_per_state'))} | {si(info.get('rate'))} | " if per_state else ""
+            out.append(f"| {short(r['name'])} | {seconds(r['median'])} | {figures}{speed} | "
+                       f"{target_text(info.get('target'))} | {met_text(info.get('target_met'))} | {notes(info)} |")
         out.append("")
     return "\n".join(out) if out else "*No benchmarks in the JSON.*\n"
 
@@ -153,7 +162,7 @@ def targets_block(data: dict[str, Any]) -> str:
             continue
         measured = (f"{si(r['info']['us_per_state'])} us/state" if "max_us_per_state" in target else
                     f"{si(r['info']['rate'])}/s" if "min_rate" in target else seconds(r["median"]))
-        lines.append(f"| `{cell(r['group'])}` | `{cell(r['name'])}` | {target_text(target)} | {measured} | "
+        lines.append(f"| `{cell(r['group'])}` | {short(r['name'])} | {target_text(target)} | {measured} | "
                      f"{met_text(r['info'].get('target_met'))} |")
     return "\n".join(lines) + "\n"
 
@@ -179,7 +188,7 @@ def machine_block(data: dict[str, Any]) -> str:
             ("C compiler", m.get("cc", "not recorded")),
             ("commit", f"`{commit}` on {c.get('branch', '?')}, {c.get('time', '?')}"),
             ("pytest-benchmark", data.get("version", "?"))]
-    return "\n".join(["| | |", "| --- | --- |"] + [f"| {k} | {cell(v)} |" for k, v in rows]) + "\n"
+    return "\n".join(["| the run | |", "| --- | --- |"] + [f"| {k} | {cell(v)} |" for k, v in rows]) + "\n"
 
 
 #: ``bench:PART`` → text from the benchmark JSON

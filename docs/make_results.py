@@ -71,6 +71,8 @@ def count(v: Any) -> str:
 
 RATES = ("safe_rate", "safe_rate_tol", "goal_rate", "margin_coverage", "margin_coverage_achieved")
 COUNTS = ("trajectories", "unsafe", "qp_infeasible", "qp_infeasible_steps", "margin_n")
+#: columns that are never negative: no sign
+UNSIGNED = ("residual_rmse", "margin", "mean_steps", "train_seconds", "eval_seconds")
 
 
 def cell_value(row: pd.Series, column: str) -> str:
@@ -82,6 +84,8 @@ def cell_value(row: pd.Series, column: str) -> str:
         return percent(v)
     if column in COUNTS:
         return count(v)
+    if column in UNSIGNED and not pd.isna(v):
+        return f"{float(v):.3g}"
     return number(v) if isinstance(v, (int, float)) or pd.isna(v) else str(v)
 
 

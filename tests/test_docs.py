@@ -249,15 +249,17 @@ def test_performance_blocks_from_a_small_results_json():
     assert groups.index("#### `1-single-state`") < groups.index("#### `2-batched-B1e+04`") < \
         groups.index("#### `new-group`")
     assert mp.GROUPS["1-single-state"] in groups
-    assert ("| `test_single_fast[c]` | 8 us | 8 | 1.25e5 | 300x | <= 25 us/state | yes | "
-            "max_error_vs_autodiff: 0 |") in groups  # describe (multi-line) is left out
-    assert "| `test_single_autodiff` | 2.4 ms | 2.4e3 | 417 | baseline |  |  |  |" in groups
-    assert "| `test_batched_autodiff[10000]` | 6.2 ms | 0.62 | 1.61e6 | baseline | >= 2e6/s | **no** |" in groups
-    # an unknown group: the same table under its name, its figures computed from the median
-    assert "| `test_new` | 500 ms | 5e5 | 2 | - |  |  | peer: a \\| b |" in groups
+    # one state per call: the median is the time per state, no per-state columns
+    assert "| benchmark | median | speed-up | target | met | notes |" in groups
+    assert "| single_fast[c] | 8 us | 300x | <= 25 us/state | yes | max_error_vs_autodiff: 0 |" in groups  # no describe
+    assert "| single_autodiff | 2.4 ms | baseline |  |  |  |" in groups
+    assert "| benchmark | median | us / state | state-steps/s | speed-up | target | met | notes |" in groups
+    assert "| batched_autodiff[10000] | 6.2 ms | 0.62 | 1.61e6 | baseline | >= 2e6/s | **no** |" in groups
+    # an unknown group: the same table under its name
+    assert "| new | 500 ms | - |  |  | peer: a \\| b |" in groups
     targets = mp.targets_block(BENCH)
-    assert "| `1-single-state` | `test_single_fast[c]` | <= 25 us/state | 8 us/state | yes |" in targets
-    assert "| `2-batched-B1e+04` | `test_batched_autodiff[10000]` | >= 2e6/s | 1.61e6/s | **no** |" in targets
+    assert "| `1-single-state` | single_fast[c] | <= 25 us/state | 8 us/state | yes |" in targets
+    assert "| `2-batched-B1e+04` | batched_autodiff[10000] | >= 2e6/s | 1.61e6/s | **no** |" in targets
     assert "test_new" not in targets and "test_single_autodiff" not in targets
     machine = mp.machine_block(BENCH)
     for row in ("| CPU | Xeon, 2.6 GHz |", "| cores | 2 |", "| load average (1 / 5 / 15 min) at the end | 3.25 / "
@@ -279,7 +281,7 @@ def test_performance_page_regenerates_from_a_results_json(tmp_path, monkeypatch)
     assert mp.main(["--json", str(path), "--check"]) == 1  # the real page holds another run's figures
     assert mp.main(["--json", str(path)]) == 0
     text = (tmp_path / "performance.md").read_text()
-    assert "| `test_single_fast[c]` | 8 us |" in text and "#### `new-group`" in text
+    assert "| single_fast[c] | 8 us |" in text and "#### `new-group`" in text
     assert mp.main(["--json", str(path), "--check"]) == 0
 
 

@@ -121,8 +121,9 @@ class RunCost:
         self.wall, self.cpu, self.load = time.perf_counter(), _cpu_seconds(), os.getloadavg()
 
     def record(self, out: Path, cells: int, resumed: bool) -> None:
-        """``cost``: wall and CPU seconds (this process and its finished workers), peak RSS (MiB, the largest
-        process), the 1/5/15-min load average at start and end, the cells run (``resumed``: others were kept)."""
+        """``cost``: wall and CPU seconds (this process and its finished worker processes; not a remote
+        executor's), peak RSS (MiB, of the largest such process), the 1/5/15-min load average at start and
+        end, the cells run (``resumed``: others were kept)."""
         usage = [resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)]
         cost = {"wall_s": time.perf_counter() - self.wall, "cpu_s": _cpu_seconds() - self.cpu,
                 "peak_rss_mib": max(u.ru_maxrss for u in usage) / 1024, "load_start": list(self.load),
