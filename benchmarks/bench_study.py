@@ -1,14 +1,16 @@
 """Target 5: ``studies/experiment3.toml`` end to end (training included): <= 60 s on 2 cores, <= 2 GB.
 
-Runs the study in a subprocess as it is (the baseline), with ``[solver] fast = true`` (the evaluation
-rollouts on the fast path), and with the trainer's exploration filter on the fast path too
-(``SafetyFilter(..., fast=True)`` patched into `hocbf.learning.trainer`: what passing the study's
-``fast`` on to the trainer gives). Skipped where the study runner (``hocbf run``) is missing;
-``-k "not study"`` leaves these out (minutes).
+Runs the study in a subprocess with ``[solver] fast = false`` (the baseline, autodiff), with ``fast = true``
+(the evaluation rollouts on the fast path, as shipped), and with the trainer's exploration filter on the
+fast path too (``SafetyFilter(..., fast=True)`` patched into `hocbf.learning.trainer`: what passing the
+study's ``fast`` on to the trainer gives). A run that fails (``hocbf run`` exits non-zero) fails the
+benchmark. Skipped where the study runner (``hocbf run``) is missing; ``-k "not study"`` leaves these out
+(minutes).
 """
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import tempfile
@@ -34,15 +36,16 @@ print(json.dumps({"rc": rc, "wall": time.perf_counter() - start,
 
 def _study(fast: bool, trainer: bool) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
-        text = STUDY.read_text()
-        if fast:
-            text = text.replace('[solver]\nname = "closed-form"', '[solver]\nname = "closed-form"\nfast = true')
+        text = re.sub(r"(?m)^fast\s*=.*\n", "", STUDY.read_text())  # the study's own setting, if any, out
+        text = text.replace("[solver]\n", f"[solver]\nfast = {'true' if fast else 'false'}\n", 1)
         study = Path(tmp) / "experiment3.toml"
         study.write_text(text)
         proc = subprocess.run([sys.executable, "-c", RUN, str(study), str(Path(tmp) / "out"), str(int(trainer))],
                               capture_output=True, text=True, cwd=ROOT)
         assert proc.returncode == 0, proc.stderr[-2000:]
-        return json.loads(proc.stdout.strip().splitlines()[-1])
+        facts = json.loads(proc.stdout.strip().splitlines()[-1])
+        assert facts["rc"] == 0, f"hocbf run failed: {proc.stderr[-2000:]}"  # a study that does not load is no figure
+        return facts
 
 
 @pytest.mark.parametrize("fast,trainer", [(False, False), (True, False), (True, True)],

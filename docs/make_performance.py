@@ -219,14 +219,17 @@ def performance_blocks(keys: list[str], data: dict[str, Any]) -> dict[str, str]:
 
 
 def run_benchmarks(json_path: Path, study: bool, extra: list[str]) -> None:
-    """``pytest benchmarks --benchmark-only --benchmark-json=json_path`` (without the study benchmark: ``-k``)."""
-    cmd = [sys.executable, "-m", "pytest", "benchmarks", "--benchmark-only", f"--benchmark-json={json_path}",
+    """``pytest benchmarks --benchmark-only --benchmark-json=...`` (without the study benchmark: ``-k``); the JSON
+    replaces ``json_path`` only when the run succeeded."""
+    fresh = json_path.with_name(json_path.name + ".new")
+    cmd = [sys.executable, "-m", "pytest", "benchmarks", "--benchmark-only", f"--benchmark-json={fresh}",
            "-p", "no:cacheprovider", *([] if study else ["-k", "not study"]), *extra]
     print("running:", " ".join(cmd), flush=True)
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    result = subprocess.run(cmd, cwd=ROOT, env=env)
-    if result.returncode not in (0, 5) or not json_path.exists():
-        raise SystemExit(f"the benchmarks failed (exit {result.returncode}); {PAGE} is unchanged")
+    result = subprocess.run(cmd, cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    if result.returncode != 0 or not fresh.exists():
+        fresh.unlink(missing_ok=True)
+        raise SystemExit(f"the benchmarks failed (exit {result.returncode}); {json_path} and {PAGE} are unchanged")
+    fresh.replace(json_path)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -278,6 +278,9 @@ def copy_figures(name: str, runs: Path, text: str) -> list[str]:
         if f"{name}-{fig.name}" in wanted:
             shutil.copyfile(fig, DOCS / "img" / f"{name}-{fig.name}")
             copied.append(f"{name}-{fig.name}")
+    for missing in sorted(wanted - set(copied)):
+        print(f"  img/{missing}: runs/{name} draws no such figure (its figures: `hocbf plot {runs / name}`)",
+              file=sys.stderr)
     return copied
 
 
