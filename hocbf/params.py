@@ -87,10 +87,32 @@ class RunTimeParams:
 
     def set(self, changes: Mapping[str, Any]) -> None:
         """Set ``changes[key]`` (array-likes of each parameter's shape) on the owners; all or none."""
+        for key, v in self.checked(changes).items():
+            setattr(self.params[key].owner, self.params[key].attr, v)
+
+    @contextmanager
+    def applied(self, changes: Mapping[str, Any] | None) -> Iterator[None]:
+        """Within: ``changes`` set as by `set`; after, every owner's attribute is the object it was
+        (a call's ``params=``: the stored parameters are unchanged)."""
+        new = self.checked({} if changes is None else changes)
+        saved = [(self.params[key].owner, self.params[key].attr, getattr(self.params[key].owner, self.params[key].attr))
+                 for key in new]
+        try:
+            for key, v in new.items():
+                setattr(self.params[key].owner, self.params[key].attr, v)
+            yield
+        finally:
+            for owner, attr, value in saved:
+                setattr(owner, attr, value)
+
+    def checked(self, changes: Mapping[str, Any]) -> dict[str, Tensor]:
+        """``changes`` as float64 tensors of each parameter's shape, or an error naming the parameter."""
+        if not isinstance(changes, Mapping):
+            raise ConfigError(f"run-time parameters must be a dict {{name: value}}, got {type(changes).__name__}; "
+                              f"this filter's are: {self._names()}")
         unknown = sorted(set(changes) - set(self.params))
         if unknown:
-            valid = ", ".join(repr(k) for k in self.params) or "none (no barrier or controller declares runtime_params)"
-            raise ConfigError(f"unknown run-time parameter(s) {unknown}; this filter's are: {valid}")
+            raise ConfigError(f"unknown run-time parameter(s) {unknown}; this filter's are: {self._names()}")
         new = {}
         for key, value in changes.items():
             p = self.params[key]
@@ -99,12 +121,16 @@ class RunTimeParams:
             except (TypeError, ValueError, RuntimeError):
                 raise ConfigError(f"run-time parameter {key!r} must be numbers of shape {p.shape}, got {value!r}") from None
             if tuple(v.shape) != p.shape and not (v.numel() == p.size and v.dim() <= 1):
-                raise ShapeError(f"run-time parameter {key!r} has shape {p.shape}, got {tuple(v.shape)}")
+                raise ShapeError(f"run-time parameter {key!r} has shape {p.shape}, got {tuple(v.shape)} (one value "
+                                 f"shared by every state); this filter's are: {self._names(shapes=True)}")
             if not bool(torch.isfinite(v).all()):
                 raise ConfigError(f"run-time parameter {key!r} must be finite, got {v.tolist()}")
             new[key] = v.reshape(p.shape).clone()
-        for key, v in new.items():
-            setattr(self.params[key].owner, self.params[key].attr, v)
+        return new
+
+    def _names(self, shapes: bool = False) -> str:
+        return ", ".join(f"{k!r} {p.shape}" if shapes else repr(k) for k, p in self.params.items()) or (
+            "none (no barrier or controller declares runtime_params)")
 
     def vector(self) -> Tensor:
         """The current values packed in key order: ``(P,)`` float64 (rebuilt only after a change)."""

@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from typing import Literal, Union
@@ -185,8 +185,14 @@ class SafetyFilter:
             rows_a.append(a), rows_b.append(b), values.append(h)
         return torch.cat(rows_a, 1), torch.cat(rows_b, 1), torch.cat(values, 1)
 
-    def filter(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None) -> FilterResult:
-        """Filter a batch ``x: (B, n)``, ``t: (B,)``; ``u_nominal: (B, m)`` replaces the controller's ``k``."""
+    def filter(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None,
+               params: Mapping[str, object] | None = None) -> FilterResult:
+        """Filter a batch ``x: (B, n)``, ``t: (B,)``; ``u_nominal: (B, m)`` replaces the controller's ``k``;
+        ``params`` (``{name: value}``, each value shared by the batch) are run-time parameters for this call
+        only: the filter's stored ones (`update`) are unchanged after it."""
+        if params is not None:
+            with RunTimeParams.of(self).applied(params):
+                return self.filter(x, t, u_nominal)
         result = self._accelerated(x, t, u_nominal, solve=True)
         return result if result is not None else self._filter_autodiff(x, t, u_nominal)
 
@@ -221,9 +227,10 @@ class SafetyFilter:
         result = self.solve(u_nom, A, b, x)
         return FilterResult(result.u, u_nom, result.status, A, b, h, result.slack)
 
-    def __call__(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None) -> Tensor:
-        """The filtered input ``(B, m)``."""
-        return self.filter(x, t, u_nominal).u
+    def __call__(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None,
+                 params: Mapping[str, object] | None = None) -> Tensor:
+        """The filtered input ``(B, m)`` (``params``: run-time parameters for this call only, see `filter`)."""
+        return self.filter(x, t, u_nominal, params).u
 
     def fused_step(self, system: System, dt: float) -> FusedRollout | None:
         """The filter and one RK4 step of ``system`` fused by the accelerator (for `simulate`); else ``None``."""

@@ -174,3 +174,56 @@ def test_untraceable_activation_stays_in_torch():
     assert not fast._compiled.spec.networks and "softplus" in fast.describe()
     x, t = states(30)
     assert_close(fast.filter(x, t), filt.filter(x, t), 1e-10)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_per_call_params_equal_rebuilt_and_do_not_persist(backend):
+    filt = moving_filter(fast=True)
+    fast = compile_filter(filt, backend=backend)
+    x, t = states(40 if backend == "c" else 8, seed=3)
+    stored = filt.runtime_params()
+    plain = fast.filter(x, t)
+    for change in CHANGES:
+        values = {"center": (-2.0, 0.0), "velocity": (0.06, 0.0), "goal": (2.5, 2.5)}
+        values.update({key.split(".")[1]: v for key, v in change.items()})
+        rebuilt = moving_filter(values["center"], values["velocity"], values["goal"])
+        want = rebuilt.filter(x, t)
+        for got in (fast.filter(x, t, params=change), filt.filter(x, t, params=change)):
+            assert_close(got, want)
+            assert not torch.allclose(got.h, plain.h)  # the change reached the kernel
+        torch.testing.assert_close(filt(x, t, params=change), want.u, atol=TOL, rtol=TOL)
+        # autodiff with per-call params is the same rebuilt filter
+        assert_close(moving_filter().filter(x, t, params=change), want)
+        # with a given action too
+        action = torch.linspace(-1, 1, x.shape[0], dtype=torch.float64).reshape(-1, 1)
+        assert_close(fast.filter(x, t, u_nominal=action, params=change), rebuilt.filter(x, t, u_nominal=action))
+        assert {k: v.tolist() for k, v in filt.runtime_params().items()} == {k: v.tolist() for k, v in stored.items()}
+        assert_close(fast.filter(x, t), plain)  # the next call without params uses the stored ones
+    assert fast.traces == 2  # once with the controller, once with k given; never for a parameter
+
+
+def test_per_call_params_errors_name_the_parameter_and_list_the_known_ones():
+    filt = moving_filter(fast=True)
+    x, t = states(4)
+    known = r"'moving-circle.center', 'moving-circle.velocity', 'go-to-goal.goal'"
+    with pytest.raises(ConfigError, match=r"unknown run-time parameter\(s\) \['radius'\].*" + known):
+        filt(x, t, params={"radius": 1.0})
+    with pytest.raises(ShapeError, match=r"'go-to-goal.goal' has shape \(2,\), got \(4, 2\).*'moving-circle.center' "
+                                         r"\(2,\)"):
+        filt(x, t, params={"go-to-goal.goal": torch.zeros(4, 2)})
+    with pytest.raises(ConfigError, match="must be a dict.*" + known):
+        filt.filter(x, t, params=[("go-to-goal.goal", (1.0, 1.0))])
+    assert filt.runtime_params()["go-to-goal.goal"].tolist() == [2.5, 2.5]
+
+
+def test_per_call_params_of_a_baked_parameter_equal_autodiff():
+    system = hocbf.make_system("unicycle")
+    ctrl = hocbf.make_controller("go-to-goal", system=system)
+    filt = SafetyFilter(system, [HOCBF.exponential(Gate(), system, K=[1.0, 6.0])], ctrl, fast=True)
+    x, t = states(30)
+    for level in (1.5, 3.0):
+        got = filt.filter(x, t, params={"Gate.level": level})
+        filt.update({"Gate.level": level})
+        assert_close(got, filt._filter_autodiff(x, t))
+        filt.update({"Gate.level": 1.0})
+    assert float(filt.cbfs[0].barrier.level) == 1.0

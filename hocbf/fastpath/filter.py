@@ -12,13 +12,14 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import torch
 from torch import Tensor
 
 from ..errors import ConfigError
+from ..params import RunTimeParams
 from ..safety_filter import FilterResult
 from ..solver_choice import chosen_by_auto
 from ..system import System
@@ -168,14 +169,19 @@ class FastFilter:
         return self._run_python(kernel, x, t, extra)
 
     # the filter --------------------------------------------------------------------------------
-    def filter(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None) -> FilterResult:
-        """Filter a batch ``x: (B, n)``, ``t: (B,)``, as `SafetyFilter.filter`."""
+    def filter(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None,
+               params: Mapping[str, object] | None = None) -> FilterResult:
+        """Filter a batch ``x: (B, n)``, ``t: (B,)``, as `SafetyFilter.filter` (``params``: for this call only)."""
+        if params is not None:
+            with RunTimeParams.of(self.source).applied(params):
+                return self.filter(x, t, u_nominal)
         result = self.run(x, t, u_nominal)
         return result if result is not None else self.source._filter_autodiff(x, t, u_nominal)
 
-    def __call__(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None) -> Tensor:
+    def __call__(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None,
+                 params: Mapping[str, object] | None = None) -> Tensor:
         """The filtered input ``(B, m)``."""
-        return self.filter(x, t, u_nominal).u
+        return self.filter(x, t, u_nominal, params).u
 
     def constraints(self, x: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Stacked rows ``A: (B, q, m)``, ``b: (B, q)`` and barrier values ``h: (B, q)``."""
