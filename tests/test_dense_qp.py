@@ -244,3 +244,72 @@ def test_fused_closed_forms_apply_the_policies(policy, rho):
     for i in range(0, B, 37):
         py = fused.solve_scalar(k1[i, 0], a1[i], b1[i], lb[i, 0], ub[i, 0], rho)
         np.testing.assert_allclose(py[0][0], u1[i], atol=1e-12, rtol=1e-12)
+
+
+# the fast relaxed path (one-row certificate, PDAS stage 1, warm-started stage 2) against Goldfarb-Idnani alone
+_GI_ONLY = {"hocbf_box_infeasible(m, q, A, b, lb, ub) ? 2 : ": "",
+            "int pdas = hocbf_dense_pdas(m, q, An, bn, lb, ub, k, eps, u, bs, V, 0);": "int pdas = 3;"}
+
+
+def _gi_only_solve(k, A, b, lb, ub, policy="least-violation", rho=1e6):
+    """`dense_qp.solve` compiled with every relaxed-path shortcut taken out: each stage a cold GI solve."""
+    source = dense_qp.BATCH_C
+    for old, new in _GI_ONLY.items():
+        assert source.count(old) == 1, old
+        source = source.replace(old, new)
+    lib = cbuild.build(source)
+    fn = lib.hocbf_dense_qp_batch
+    fn.restype, fn.argtypes = dense_qp.build_batch().hocbf_dense_qp_batch.restype, dense_qp.build_batch().hocbf_dense_qp_batch.argtypes
+    k, A, b, lb, ub = (np.ascontiguousarray(a[None], dtype=np.float64) for a in (k, A, b, lb, ub))
+    q, m = A.shape[1:]
+    u, viol, status = np.empty((1, m)), np.empty((1, q)), np.empty(1, dtype=np.int64)
+    assert fn(1, m, q, *(a.ctypes.data for a in (k, A, b, lb, ub)), dense_qp.POLICY_CODES[policy], rho,
+              u.ctypes.data, viol.ctypes.data, status.ctypes.data) < 0
+    return u[0], int(status[0]), viol[0]
+
+
+@st.composite
+def jointly_infeasible(draw):
+    """Rows each feasible in the box alone, infeasible together: ``a·u >= β`` and ``a·u <= β − δ``, among others."""
+    k, A, b, lb, ub = draw(problems())
+    m = len(k)
+    a = np.array(draw(st.lists(num, min_size=m, max_size=m)))
+    if not a.any():
+        a[0] = 1.0
+    beta = draw(st.floats(-0.9, 0.9)) * (np.abs(a) @ ub)
+    delta = draw(st.floats(1e-3, 1.0))
+    return k, np.vstack([A[:14], a, -a]), np.r_[b[:14], beta, delta - beta], lb, ub
+
+
+@st.composite
+def axis_rows(draw):
+    """Rows along the axes (a box of its own, as a double integrator's position limits give): ``±c u_i >= b``,
+    some beyond the input box, so a row and a face of the box are parallel at the answer."""
+    m = draw(st.integers(1, 4))
+    rows, b = [], []
+    for i in range(m):
+        for sign in (1.0, -1.0):
+            rows.append(sign * draw(st.sampled_from([1.0, 0.5, 2.0])) * np.eye(m)[i])
+            b.append(draw(st.floats(-3.0, 3.0)))
+    k = np.array(draw(st.lists(num, min_size=m, max_size=m)))
+    half = np.array(draw(st.lists(st.floats(0.1, 2.0), min_size=m, max_size=m)))
+    return k, np.array(rows), np.array(b), -half, half
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.one_of(problems(), problems(infeasible=True), jointly_infeasible(), axis_rows()))
+def test_fast_relaxed_path_equals_goldfarb_idnani_alone(prob):
+    for policy in ("least-violation", "slack"):
+        want = _gi_only_solve(*prob, policy=policy)
+        u, status, viol = (a[0] for a in dense_qp.solve(*(a[None] for a in prob), policy=policy))
+        assert status == want[1]
+        scale = 1 + np.abs(want[0]).max()
+        if status == OPTIMAL:
+            np.testing.assert_allclose(u, want[0], atol=1e-12 * scale, rtol=0)
+            continue
+        # relaxed: never more violation (GI's stage 1 leaves an O(ε²) error, PDAS's one rounding), u as
+        # close as the validation's floor on relaxed states
+        norm = np.linalg.norm(prob[1], axis=1)
+        norm[norm == 0] = 1.0
+        assert np.linalg.norm(viol / norm) <= np.linalg.norm(want[2] / norm) + 1e-12 * (1 + np.abs(prob[2]).max())
+        np.testing.assert_allclose(u, want[0], atol=1e-6 * scale, rtol=0)

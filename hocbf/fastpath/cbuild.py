@@ -22,8 +22,9 @@ import warnings
 from functools import lru_cache
 from pathlib import Path
 
-#: exact IEEE arithmetic (no fused multiply-add, no fast-math), so results match torch to rounding
-FLAGS = ("-O2", "-shared", "-fPIC", "-ffp-contract=off", "-fno-math-errno", "-std=gnu11")
+#: exact IEEE arithmetic (no fused multiply-add, no fast-math), so results match torch to rounding;
+#: -O3 vectorizes and clones (the dense QP per constant m, q) but never reassociates a sum without fast-math
+FLAGS = ("-O3", "-shared", "-fPIC", "-ffp-contract=off", "-fno-math-errno", "-std=gnu11")
 
 
 class BuildError(RuntimeError):
