@@ -132,3 +132,15 @@ def test_default_autodiff_active_set(benchmark, name):
     benchmark.group = f"10-{name}-B10000"
     benchmark.extra_info = {"states": 10_000, "note": "fast=False: autodiff + torch active-set"}
     benchmark.pedantic(filt, args=(x, t), rounds=3, iterations=1)
+
+
+@pytest.mark.parametrize("status", ["feasible", "relaxed"])
+@pytest.mark.parametrize("name", ["box3d", "box3d-obstacle"])
+def test_default_by_status(benchmark, name, status):
+    """The default filter on only the feasible, or only the relaxed (least-violation), of B = 1e4 states."""
+    filt, x, t = _default(name, 10_000)
+    keep = (filt.filter(x, t).status != 0) == (status == "relaxed")
+    xs, ts = x[keep].contiguous(), t[keep].contiguous()
+    benchmark.group = f"10-{name}-by-status"
+    benchmark.extra_info = {"states": int(keep.sum()), "status": status}
+    benchmark(filt, xs, ts)

@@ -10,6 +10,7 @@ import torch
 from problems import GOAL, experiment3, starts
 
 from hocbf import simulate
+from hocbf.fastpath import set_threads
 
 N, STEPS, DT = 50, 1000, 0.2
 TARGET = {"min_rate": 5e5}
@@ -32,3 +33,21 @@ def test_rollout(benchmark, fast, learned):
         ref = _rollout(experiment3(learned=learned)[0], real, x0)
         benchmark.extra_info["max_state_error_vs_autodiff"] = float((_rollout(filt, real, x0).x - ref.x).abs().max())
     benchmark.pedantic(_rollout, args=(filt, real, x0), rounds=5 if fast else 2, iterations=1)
+
+
+@pytest.mark.parametrize("threads", [2])
+def test_rollout_learned_threads(benchmark, threads):
+    """The learned rollout with the kernel's loop on ``threads`` threads (`hocbf.fastpath.set_threads`;
+    50 states = 4 tiles): wall clock only means something where the cores are free."""
+    filt, real = experiment3(fast=True, learned=True)
+    x0 = starts(N)
+    ref = _rollout(filt, real, x0)
+    set_threads(threads)
+    try:
+        got = _rollout(filt, real, x0)
+        benchmark.group = "4-rollout-exp3-learned"
+        benchmark.extra_info = {"states": N * STEPS, "threads": threads, "target": TARGET,
+                                "max_state_error_vs_one_thread": float((got.x - ref.x).abs().max())}
+        benchmark.pedantic(_rollout, args=(filt, real, x0), rounds=5, iterations=1)
+    finally:
+        set_threads(1)

@@ -14,8 +14,9 @@ from .cbuild import BuildError, cache_dir, compiler
 from .fallback import FastPathWarning
 from .filter import FastFilter, accelerate, compile_filter
 from .scalar import TraceError
+from .threads import get_threads, set_threads
 
 register_accelerator(DEFAULT_ACCELERATOR, accelerate)
 
 __all__ = ["BuildError", "FastFilter", "FastPathWarning", "TraceError", "accelerate", "cache_dir",
-           "compile_filter", "compiler"]
+           "compile_filter", "compiler", "get_threads", "set_threads"]

@@ -69,9 +69,35 @@ def platform_tag() -> str:
                      str(sysconfig.get_config_var("SOABI") or "")])
 
 
+@lru_cache(maxsize=8)
+def _openmp(cc: str) -> bool:
+    """Whether ``cc -fopenmp`` builds a shared library (the kernels' loops may then run on threads)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / "probe.c"
+        src.write_text("int probe(int n) { int s = 0;\n#pragma omp parallel for reduction(+:s)\n"
+                       "for (int i = 0; i < n; ++i) s += i;\nreturn s; }\n")
+        try:
+            proc = subprocess.run([cc, *FLAGS, "-fopenmp", "-o", str(Path(tmp) / "probe.so"), str(src)],
+                                  capture_output=True, timeout=60)
+        except (OSError, subprocess.SubprocessError):
+            return False
+        return proc.returncode == 0
+
+
+def openmp() -> bool:
+    """Whether the compiler found has OpenMP."""
+    cc = compiler()
+    return cc is not None and _openmp(cc)
+
+
+def flags(cc: str) -> tuple[str, ...]:
+    """`FLAGS`, and ``-fopenmp`` where ``cc`` has it."""
+    return FLAGS + (("-fopenmp",) if _openmp(cc) else ())
+
+
 def cache_key(source: str, cc: str) -> str:
     """The cache key of ``source`` compiled by ``cc`` here: 32 hex digits."""
-    parts = [source, cc, compiler_identity(cc), platform_tag(), *FLAGS]
+    parts = [source, cc, compiler_identity(cc), platform_tag(), *flags(cc)]
     return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:32]
 
 
@@ -124,7 +150,7 @@ def _compile(folder: Path, lib: Path, source: str, cc: str) -> None:
         src = Path(tmp) / "kernel.c"
         src.write_text(source)
         out = Path(tmp) / "kernel.so"
-        proc = subprocess.run([cc, *FLAGS, "-o", str(out), str(src), "-lm"], capture_output=True, text=True)
+        proc = subprocess.run([cc, *flags(cc), "-o", str(out), str(src), "-lm"], capture_output=True, text=True)
         if proc.returncode != 0:
             raise BuildError(f"{cc} failed on a generated kernel: {proc.stderr.strip()[:2000]}")
         os.replace(out, lib)  # atomic: a concurrent build of the same key is harmless

@@ -13,7 +13,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-from . import dense_qp, network, qp
+from . import dense_qp, network, qp, threads
 from .cbuild import build
 from .scalar import C_PRELUDE, PY_NAMESPACE, Scalar, emit_body
 from .trace import Traced
@@ -120,7 +120,7 @@ def c_source(spec: StepSpec, step: Traced, rk4: Traced | None = None) -> str:
     q, m = spec.q, spec.m
     a0, b0, u0 = lay.offset("A"), lay.offset("b"), lay.offset("u_nom")
     finite = " && ".join(f"isfinite(o[{k}])" for k in range(a0, b0 + q))
-    body.append(f"if (bad < 0 && !({finite})) bad = i;")
+    body.append(f"if (!({finite}) && i < bad) bad = i;")
     if spec.qp == "row":
         body.append(f"hocbf_qp_row({m}, o + {u0}, o + {a0}, o[{b0}], LB, UB, {spec.rho!r}, "
                     f"o + {lay.offset('u')}, o + {lay.offset('slack')}, o + {lay.offset('status')});")
@@ -132,7 +132,7 @@ def c_source(spec: StepSpec, step: Traced, rk4: Traced | None = None) -> str:
         policy = dense_qp.SLACK if spec.rho > 0 else dense_qp.LEAST_VIOLATION
         body.append(f"{{ int s = hocbf_dense_qp({m}, {q}, o + {u0}, o + {a0}, o + {b0}, LB, UB, {policy}, "
                     f"{spec.rho!r}, o + {lay.offset('u')}, o + {lay.offset('slack')}); "
-                    f"o[{lay.offset('status')}] = s; if (s == {dense_qp.FAILED} && bad < 0) bad = i; }}")
+                    f"o[{lay.offset('status')}] = s; if (s == {dense_qp.FAILED} && i < bad) bad = i; }}")
     if spec.qp is not None:
         body.append(f"infeasible += o[{lay.offset('status')}] != 0.0;")
     if rk4 is not None:
@@ -148,17 +148,33 @@ def c_source(spec: StepSpec, step: Traced, rk4: Traced | None = None) -> str:
     head, loop = [], ["    for (int64_t i = 0; i < B; ++i) {", *("        " + line for line in body), "    }"]
     if spec.networks:
         head, loop = _tiled(spec, load, body)
+    # states are independent: the loop may run on threads (`threads.set_threads`); the first bad state is the
+    # least index, so the result is the same on any number of threads
+    least = MIN_TILES_PER_THREAD * network.TILE if spec.networks else MIN_STATES_PER_THREAD
+    loop = [f"    #pragma omp parallel for schedule(static) num_threads(hocbf_threads) "
+            f"if(hocbf_threads > 1 && B >= {least} * hocbf_threads) reduction(min:bad) reduction(+:infeasible)", *loop]
     return "\n".join([
-        C_PRELUDE, qp.C_SOURCE, *([dense_qp.DENSE_QP_C] if spec.qp == "dense" else []), *head,
+        C_PRELUDE, qp.C_SOURCE, *([dense_qp.DENSE_QP_C] if spec.qp == "dense" else []), *head, THREADS_C,
         f"int64_t hocbf_step(int64_t B, {params}, double* restrict out) {{",
         f"    static const double LB[{m}] = {{{', '.join(map(_c_float, lb))}}};",
         f"    static const double UB[{m}] = {{{', '.join(map(_c_float, ub))}}};",
         "    (void)LB; (void)UB;",
-        "    int64_t bad = -1, infeasible = 0;",
+        "    int64_t bad = INT64_MAX, infeasible = 0;",
         *loop,
-        "    return bad >= 0 ? bad : -1 - infeasible;",
+        "    return bad != INT64_MAX ? bad : -1 - infeasible;",
         "}",
     ])
+
+
+#: a kernel's loop runs on threads only where each gets this many states (tiles of `network.TILE`
+#: states with a fused network): below, starting threads costs more than it saves
+MIN_STATES_PER_THREAD = 2048
+MIN_TILES_PER_THREAD = 1
+#: the thread count every kernel library reads (``hocbf_set_threads``, see `threads`)
+THREADS_C = r"""
+static int hocbf_threads = 1;
+void hocbf_set_threads(int n) { hocbf_threads = n > 0 ? n : 1; }
+"""
 
 
 def c_network_width(net) -> int:
@@ -194,6 +210,7 @@ CFunction = Callable[..., int]
 def c_kernel(spec: StepSpec, step: Traced, rk4: Traced | None = None) -> CFunction:
     """The compiled ``hocbf_step`` (``(B, *input pointers, out pointer) → code``, see `c_source`)."""
     lib = build(c_source(spec, step, rk4))
+    threads.adopt(lib)
     fn = lib.hocbf_step
     fn.argtypes = [ctypes.c_int64] + [ctypes.c_void_p] * (len(spec.arguments) + 1)
     fn.restype = ctypes.c_int64

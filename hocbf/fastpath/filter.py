@@ -23,6 +23,7 @@ from ..params import RunTimeParams
 from ..safety_filter import FilterResult
 from ..solver_choice import chosen_by_auto
 from ..system import System
+from . import threads
 from .cbuild import BuildError, compiler
 from .fallback import FastPathWarning
 from .network import versions
@@ -316,7 +317,7 @@ class FastFilter:
             why = failed[1] if failed else "not set up"
             return (f"rows: autodiff (torch.func), fast path off: {why}; QP: backend {src.solver.name!r} in torch "
                     f"({src.solver_reason})")
-        rows = f"rows: generated {'C' if kernel.c is not None else 'Python (one state at a time)'}"
+        rows = f"rows: generated {f'C ({threads.describe()})' if kernel.c is not None else 'Python (one state at a time)'}"
         nominal = "nominal input k given or run in torch" if kernel.torch_controller else "controller traced"
         if kernel.residual:
             nominal += f", {kernel.networks}"

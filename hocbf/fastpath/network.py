@@ -202,14 +202,40 @@ static inline double hocbf_tanh(double v) {{
     return v != v ? v : (v < 0 ? -a : a);
 }}
 /* Y = act(X W + b) for ns states (a multiple of 4) of K inputs and N outputs (a multiple of {BLOCK}):
-   per block of 4 states x 2 vectors of L lanes, 8 accumulators in registers. */
+   per block of 8 states (then 4 for the rest) x 2 vectors of L lanes, 16 (8) accumulators in registers;
+   each output is summed over k in order, whatever the blocking. */
 #define HOCBF_DENSE(NAME, ATTRS, L)                                                                       \
 typedef double NAME##_v __attribute__((vector_size(8 * L), aligned(8)));                                 \
 ATTRS static void NAME(int64_t ns, int64_t K, int64_t N, const double* restrict X,                      \
                        const double* restrict W, const double* restrict bias, double* restrict Y, int act) {{ \
     for (int64_t j0 = 0; j0 < N; j0 += 2 * L) {{                                                         \
         const NAME##_v b0 = *(const NAME##_v*)(bias + j0), b1 = *(const NAME##_v*)(bias + j0 + L);      \
-        for (int64_t s0 = 0; s0 < ns; s0 += 4) {{                                                        \
+        int64_t s0 = 0;                                                                                 \
+        for (; s0 + 8 <= ns; s0 += 8) {{                                                                  \
+            NAME##_v c00 = b0, c01 = b1, c10 = b0, c11 = b1, c20 = b0, c21 = b1, c30 = b0, c31 = b1;    \
+            NAME##_v c40 = b0, c41 = b1, c50 = b0, c51 = b1, c60 = b0, c61 = b1, c70 = b0, c71 = b1;    \
+            const double* restrict x0 = X + s0 * K;                                                     \
+            for (int64_t k = 0; k < K; ++k) {{                                                           \
+                const NAME##_v w0 = *(const NAME##_v*)(W + k * N + j0);                                  \
+                const NAME##_v w1 = *(const NAME##_v*)(W + k * N + j0 + L);                              \
+                double a = x0[k]; c00 += a * w0; c01 += a * w1;                                          \
+                a = x0[K + k]; c10 += a * w0; c11 += a * w1;                                             \
+                a = x0[2 * K + k]; c20 += a * w0; c21 += a * w1;                                         \
+                a = x0[3 * K + k]; c30 += a * w0; c31 += a * w1;                                         \
+                a = x0[4 * K + k]; c40 += a * w0; c41 += a * w1;                                         \
+                a = x0[5 * K + k]; c50 += a * w0; c51 += a * w1;                                         \
+                a = x0[6 * K + k]; c60 += a * w0; c61 += a * w1;                                         \
+                a = x0[7 * K + k]; c70 += a * w0; c71 += a * w1;                                         \
+            }}                                                                                           \
+            double* y = Y + s0 * N + j0;                                                                \
+            *(NAME##_v*)y = c00; *(NAME##_v*)(y + L) = c01; *(NAME##_v*)(y + N) = c10;                   \
+            *(NAME##_v*)(y + N + L) = c11; *(NAME##_v*)(y + 2 * N) = c20; *(NAME##_v*)(y + 2 * N + L) = c21; \
+            *(NAME##_v*)(y + 3 * N) = c30; *(NAME##_v*)(y + 3 * N + L) = c31;                            \
+            *(NAME##_v*)(y + 4 * N) = c40; *(NAME##_v*)(y + 4 * N + L) = c41; *(NAME##_v*)(y + 5 * N) = c50; \
+            *(NAME##_v*)(y + 5 * N + L) = c51; *(NAME##_v*)(y + 6 * N) = c60; *(NAME##_v*)(y + 6 * N + L) = c61; \
+            *(NAME##_v*)(y + 7 * N) = c70; *(NAME##_v*)(y + 7 * N + L) = c71;                            \
+        }}                                                                                               \
+        for (; s0 < ns; s0 += 4) {{                                                                       \
             NAME##_v c00 = b0, c01 = b1, c10 = b0, c11 = b1, c20 = b0, c21 = b1, c30 = b0, c31 = b1;    \
             const double* restrict x0 = X + s0 * K;                                                     \
             for (int64_t k = 0; k < K; ++k) {{                                                           \
@@ -218,13 +244,13 @@ ATTRS static void NAME(int64_t ns, int64_t K, int64_t N, const double* restrict 
                 const double a0 = x0[k], a1 = x0[K + k], a2 = x0[2 * K + k], a3 = x0[3 * K + k];          \
                 c00 += a0 * w0; c01 += a0 * w1; c10 += a1 * w0; c11 += a1 * w1;                          \
                 c20 += a2 * w0; c21 += a2 * w1; c30 += a3 * w0; c31 += a3 * w1;                          \
-            }}                                                                                          \
+            }}                                                                                           \
             double* y = Y + s0 * N + j0;                                                                \
             *(NAME##_v*)y = c00; *(NAME##_v*)(y + L) = c01; *(NAME##_v*)(y + N) = c10;                   \
             *(NAME##_v*)(y + N + L) = c11; *(NAME##_v*)(y + 2 * N) = c20; *(NAME##_v*)(y + 2 * N + L) = c21; \
             *(NAME##_v*)(y + 3 * N) = c30; *(NAME##_v*)(y + 3 * N + L) = c31;                            \
-        }}                                                                                              \
-    }}                                                                                                  \
+        }}                                                                                               \
+    }}                                                                                                   \
     if (act == 1)                                                                                       \
         for (int64_t k = 0; k < ns * N; ++k) Y[k] = hocbf_tanh(Y[k]);                                    \
     else if (act == 2)                                                                                  \
