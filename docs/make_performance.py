@@ -45,6 +45,8 @@ GROUPS = {
     "jet": "The autodiff jet (the Lie derivatives of the HOCBF chain).",
     "learned-setup": "Set-up of a filter with learned residuals.",
     "params-update": "A filter's run-time parameters changed between calls (`params=`).",
+    "plant-model": "The `model` plant (the unicycle's RK4), 50 robots, `dt = 0.2`: bare (the baseline) and wrapped.",
+    "plant-mujoco": "The `mujoco-unicycle` robot, 50 robots, `dt = 0.2` (10 engine steps each): bare and wrapped.",
 }
 #: extra_info keys the table has columns for (the rest go to "notes")
 SHOWN = {"states", "baseline", "target", "us_per_state", "rate", "speedup", "target_met"}
@@ -73,6 +75,8 @@ def target_text(target: dict[str, Any] | None) -> str:
         return f">= {si(target['min_rate'])}/s"
     if "max_seconds" in target:
         return f"<= {target['max_seconds']:g} s"
+    if "max_overhead" in target:
+        return f"<= +{target['max_overhead']:.0%} over the baseline (paired)"
     return ""
 
 
@@ -161,7 +165,9 @@ def targets_block(data: dict[str, Any]) -> str:
         if not target:
             continue
         measured = (f"{si(r['info']['us_per_state'])} us/state" if "max_us_per_state" in target else
-                    f"{si(r['info']['rate'])}/s" if "min_rate" in target else seconds(r["median"]))
+                    f"{si(r['info']['rate'])}/s" if "min_rate" in target else
+                    f"{r['info'].get('overhead_vs_bare', float('nan')):+.0%}" if "max_overhead" in target else
+                    seconds(r["median"]))
         lines.append(f"| `{cell(r['group'])}` | {short(r['name'])} | {target_text(target)} | {measured} | "
                      f"{met_text(r['info'].get('target_met'))} |")
     return "\n".join(lines) + "\n"
