@@ -78,7 +78,8 @@ def test_a_mujoco_frame_shows_the_obstacle_where_it_was_inside_the_window(mujoco
         return image[int(row), int(col)]
 
     def yellow(p: np.ndarray) -> bool:
-        return p[0] > 150 and p[1] > 150 and p[2] < 110  # the figures' obstacle colour, lit
+        # the figures' obstacle colour, lit: red and green high, blue far below them (the floor is grey, r ≈ g ≈ b)
+        return p[0] > 150 and p[1] > 150 and p[0] - p[2] > 80
 
     assert yellow(pixel(1.0, 0.0)) and yellow(pixel(1.0, 0.35))
     assert not yellow(pixel(-2.0, 0.0)) and not yellow(pixel(1.0, 0.7))  # not where it was at t = 0; its edge
