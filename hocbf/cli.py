@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections.abc import Sequence
+import warnings
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from .errors import ConfigError, HocbfError
@@ -281,9 +282,19 @@ def _silence_stdout() -> None:
         pass
 
 
+def _one_line_warnings(command: str) -> Callable[..., str]:
+    """Warnings print as ``hocbf COMMAND: warning: Category: message``, without the source line under them;
+    returns the formatter it replaced."""
+    previous = warnings.formatwarning
+    warnings.formatwarning = lambda message, category, *_args, **_kw: (
+        f"hocbf {command}: warning: {category.__name__}: {message}\n")
+    return previous
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``hocbf`` console script; a `HocbfError` prints one line and exits 2."""
     args = parser().parse_args(argv)
+    previous = _one_line_warnings(args.command)
     try:
         return args.func(args)
     except HocbfError as exc:
@@ -295,6 +306,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BrokenPipeError:  # `hocbf plugins | head`: the reader left; say nothing more
         _silence_stdout()
         return 141
+    finally:
+        warnings.formatwarning = previous
 
 
 if __name__ == "__main__":

@@ -119,3 +119,17 @@ def test_fit_names_a_bad_cell(tmp_path, capsys):
     assert main(["fit", str(tmp_path / "log.csv"), "--study", str(STUDIES / "experiment1.toml"),
                  "--cell", "nope"]) == 2
     assert "no sweep cell 'nope'" in capsys.readouterr().err
+
+
+def test_warnings_print_one_line_without_source(capsys):
+    import warnings
+
+    import hocbf.cli as cli
+
+    saved = warnings.formatwarning
+    try:
+        cli._one_line_warnings("run")
+        text = warnings.formatwarning("5 held-out scores are too few", UserWarning, "margin.py", 176, "eps = ...")
+    finally:
+        warnings.formatwarning = saved
+    assert text == "hocbf run: warning: UserWarning: 5 held-out scores are too few\n"
