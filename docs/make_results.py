@@ -72,8 +72,7 @@ def count(v: Any) -> str:
 RATES = ("safe_rate", "safe_rate_tol", "goal_rate", "margin_coverage", "margin_coverage_achieved", "margin_exceeded")
 COUNTS = ("trajectories", "unsafe", "qp_infeasible", "qp_infeasible_steps", "margin_n")
 #: columns that are never negative: no sign
-UNSIGNED = ("residual_rmse", "margin", "mean_steps", "train_seconds", "eval_seconds", "diff_window", "margin_exceeded",
-            "margin_n", "margin_coverage", "margin_coverage_achieved", "qp_infeasible", "trajectories", "unsafe")
+UNSIGNED = ("residual_rmse", "margin", "mean_steps", "train_seconds", "eval_seconds", "diff_window")
 
 
 def cell_value(row: pd.Series, column: str) -> str:

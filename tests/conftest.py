@@ -32,6 +32,23 @@ def paper_starts(n: int, seed: int = 0, goal=(2.5, 2.5)) -> torch.Tensor:
     return torch.cat([p, heading[:, None]], dim=1)
 
 
+def interrupt_at_cell(monkeypatch, n: int = 2) -> tuple[list[str], object]:
+    """Make the study runner raise KeyboardInterrupt as cell ``n`` starts; returns (cells started, the real
+    ``run_cell``)."""
+    from hocbf.study import runner
+
+    real_run_cell, calls = runner.run_cell, []
+
+    def stop_at(config, cell, progress=False):
+        calls.append(cell.name)
+        if len(calls) == n:
+            raise KeyboardInterrupt
+        return real_run_cell(config, cell, progress)
+
+    monkeypatch.setattr(runner, "run_cell", stop_at)
+    return calls, real_run_cell
+
+
 def pytest_collection_modifyitems(config, items):
     """Studies whose plant needs MuJoCo (studies/mujoco-*.toml) are skipped where the mujoco extra is missing."""
     import importlib.util

@@ -8,6 +8,7 @@ import math
 import pandas as pd
 import pytest
 import torch
+from conftest import interrupt_at_cell
 
 from hocbf import ConfigError, make_barrier, make_controller, make_plant, make_system, simulate, simulate_plant
 from hocbf.chain import HOCBF
@@ -194,15 +195,7 @@ def test_oracle_row_says_why_without_a_model_and_resume_continues(tmp_path, monk
     sweep = {"grid": {"plant.noise_std": [0.0, 0.02]}}
     s = study(plant={"name": "model", "lag": 0.4}, sweep=sweep,
               evaluation={**STUDY["evaluation"], "methods": ["nominal", "learned", "oracle"]})
-    real_run_cell, calls = runner.run_cell, []
-
-    def stop_at_second(config, cell, progress=False):
-        calls.append(cell.name)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-        return real_run_cell(config, cell, progress)
-
-    monkeypatch.setattr(runner, "run_cell", stop_at_second)
+    calls, real_run_cell = interrupt_at_cell(monkeypatch)
     with pytest.raises(KeyboardInterrupt):
         s.run(tmp_path, progress=False)
     monkeypatch.setattr(runner, "run_cell", real_run_cell)

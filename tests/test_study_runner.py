@@ -7,6 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import torch
+from conftest import interrupt_at_cell
 
 from hocbf import ConfigError
 from hocbf.study import Study, parse_study, reproducible
@@ -95,15 +96,7 @@ def test_rows_count_what_the_rollouts_did(full_run):
 
 def test_interrupted_run_resumes_to_the_same_table(full_run, tmp_path, monkeypatch):
     _, uninterrupted = full_run
-    real_run_cell, calls = runner.run_cell, []
-
-    def stop_at_second(config, cell, progress=False):
-        calls.append(cell.name)
-        if len(calls) == 2:
-            raise KeyboardInterrupt
-        return real_run_cell(config, cell, progress)
-
-    monkeypatch.setattr(runner, "run_cell", stop_at_second)
+    calls, real_run_cell = interrupt_at_cell(monkeypatch)
     with pytest.raises(KeyboardInterrupt):
         tiny().run(tmp_path, progress=False)
     partial = results_io.read_results(tmp_path)
