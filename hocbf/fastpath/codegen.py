@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 from . import dense_qp, network, qp, threads
 from .cbuild import build
-from .scalar import C_PRELUDE, PY_NAMESPACE, Scalar, emit_body
+from .scalar import C_PRELUDE, PY_NAMESPACE, emit_body
 from .trace import Traced
 
 
@@ -249,8 +249,3 @@ def py_kernel(spec: StepSpec, step: Traced) -> Callable[..., tuple[list[float], 
 
     run.source = source  # type: ignore[attr-defined]
     return run
-
-
-def outputs_of(traced: Traced, names: Sequence[str]) -> list[Scalar]:
-    """The flat output scalars of ``names``."""
-    return [o for key in names for o in traced.outputs[key]]

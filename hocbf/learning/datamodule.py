@@ -1,8 +1,8 @@
-"""`ReplayDataModule`: seeded train/validation batches of measured rows, from a buffer or plain tensors."""
+"""`ReplayDataModule`: seeded train/validation batches of measured rows (a buffer's ``rows`` or plain tensors)."""
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Mapping, Sequence
 from typing import TYPE_CHECKING, Any
 
 import lightning as L
@@ -15,8 +15,6 @@ from hocbf.errors import ConfigError, ShapeError
 
 if TYPE_CHECKING:
     from hocbf.jet import Jet
-
-    from .buffer import ReplayBuffer
 
 
 class TensorDictDataset(Dataset):
@@ -80,17 +78,6 @@ class ReplayDataModule(L.LightningDataModule):
         self.groups = None if groups is None else np.asarray(groups)
         self.train_set: TensorDictDataset | None = None
         self.val_set: TensorDictDataset | None = None
-
-    @classmethod
-    def from_buffer(cls, buffer: ReplayBuffer, barrier: int = 0, jet: Callable[[Tensor, Tensor], Jet] | None = None,
-                    trajectories: np.ndarray | None = None, **kwargs: Any) -> ReplayDataModule:
-        """One barrier's rows (optionally of some trajectory ids); ``jet`` (``HOCBF.jet``) adds the nominal parts."""
-        rows = buffer.rows(barrier, trajectories)
-        data = {k: rows[k] for k in ("x", "t", "u", "u_lower", "targets", "history") if k in rows}
-        if jet is not None:
-            data.update(nominal_columns(jet(rows["x"], rows["t"])))
-        kwargs.setdefault("groups", rows["trajectory"].numpy())
-        return cls(data, **kwargs)
 
     def split(self) -> tuple[np.ndarray, np.ndarray]:
         """Row indices ``(train, val)``; whole groups go to validation when ``groups`` is set."""
