@@ -29,6 +29,11 @@ class RelativeDegreeError(HocbfError, ValueError):
     """The declared relative degree disagrees with the detected one, or none was found."""
 
 
+class SolverError(HocbfError, RuntimeError):
+    """A QP solver failed on a problem it should solve: its iteration limit, or no solution of a relaxed QP
+    (which always has one). Not the user's setting: raise the solver's limit or pick another backend."""
+
+
 class InfeasibleError(HocbfError, RuntimeError):
     """A safety-filter QP has no solution and the policy is ``raise``."""
 

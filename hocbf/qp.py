@@ -96,6 +96,17 @@ def violation(problem: QPProblem, u: Tensor) -> Tensor:
     return (problem.b.to(u) - (problem.A.to(u) @ u[..., None])[..., 0]).clamp_min(0.0)
 
 
+def too_many_rows(solver: QPBackend, q: int) -> str | None:
+    """The error for a backend that takes fewer rows than ``q`` (``None`` when it takes them): the one check
+    of the row limit, made by `QPBackend.__call__` (and by `SafetyFilter` for a backend of its own kind)."""
+    limit = getattr(solver, "max_constraints", None)
+    if limit is None or q <= limit:
+        return None
+    return (f"QP backend {getattr(solver, 'name', type(solver).__name__)!r} takes at most {limit} constraint(s), "
+            f"got {q}; use solver='auto' (the default: the closed form for one row, 'active-set' for more) or "
+            "'active-set', 'daqp', 'piqp', 'qpsolvers'")
+
+
 #: proximal refinements of least-violation's stage 1 (see `QPBackend.least_violation`)
 REFINE_STEPS = 2
 
@@ -125,12 +136,9 @@ class QPBackend(ABC):
 
     def __call__(self, problem: QPProblem) -> QPResult:
         """Check the problem, solve it on unit-normal rows, apply the infeasibility policy."""
-        q = problem.num_constraints
-        if self.max_constraints is not None and q > self.max_constraints:
-            raise ConfigError(
-                f"QP backend {self.name!r} takes at most {self.max_constraints} constraint(s), "
-                f"got {q}; use solver='active-set', 'daqp', 'piqp' or 'qpsolvers' for several rows"
-            )
+        error = too_many_rows(self, problem.num_constraints)
+        if error:
+            raise ConfigError(error)
         norm = row_norms(problem.A)
         unit = replace(problem, A=problem.A / norm[..., None], b=problem.b / norm.to(problem.b))
         if self.policy == "slack":

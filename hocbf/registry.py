@@ -2,12 +2,13 @@
 from __future__ import annotations
 
 import difflib
+import inspect
 import warnings
 from dataclasses import dataclass
 from importlib import metadata
 from typing import Any
 
-from .errors import ConfigError, HocbfError, UnknownPluginError
+from .errors import ConfigError, UnknownPluginError
 
 class PluginConflictWarning(UserWarning):
     """Two installed distributions declare the same plugin name in one group."""
@@ -101,12 +102,16 @@ def lookup(group: str, name: str) -> Any:
 def make(group: str, name: str, /, **kwargs: Any) -> Any:
     """Build plugin ``name`` of ``group`` with ``kwargs``; the object remembers its ``plugin_name``."""
     factory = lookup(group, name)
-    try:
-        obj = factory(**kwargs)
-    except HocbfError:
-        raise
-    except (TypeError, ValueError) as exc:  # a missing, unknown or malformed argument (radius="abc")
-        raise ConfigError(f"{group} plugin {name!r}: {exc}") from exc
+    try:  # only a call that does not fit the signature is the user's error; one raised inside is the plugin's
+        signature = inspect.signature(factory)
+    except (TypeError, ValueError):  # no signature to check (a builtin): the call itself decides
+        signature = None
+    if signature is not None:
+        try:
+            signature.bind(**kwargs)
+        except TypeError as exc:  # a missing or unknown argument
+            raise ConfigError(f"{group} plugin {name!r}: {exc}") from exc
+    obj = factory(**kwargs)
     try:
         obj.plugin_name = name
     except AttributeError:

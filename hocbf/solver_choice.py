@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from .errors import ConfigError
-from .qp import QPBackend
+from .qp import QPBackend, too_many_rows  # noqa: F401 (the one row-limit check, re-exported)
 
 #: the most candidate active sets `active-set` enumerates (``plugins/active_set.py: MAX_CANDIDATES``)
 ACTIVE_SET_CANDIDATES = 1 << 16
@@ -55,11 +55,3 @@ def choose_solver(solver: str | QPBackend, policy: str | None, q: int, m: int, b
             "or pass the solver by name")
     return solver, f"solver {getattr(solver, 'name', type(solver).__name__)!r} given as an instance"
 
-
-def too_many_rows(solver: QPBackend, q: int) -> str | None:
-    """The error for a backend that takes fewer rows than ``q`` (``None`` when it takes them)."""
-    limit = getattr(solver, "max_constraints", None)
-    if limit is None or q <= limit:
-        return None
-    return (f"QP backend {solver.name!r} takes at most {limit} constraint(s), got {q}; use solver='auto' "
-            "(the default: the closed form for one row, 'active-set' for more) or 'active-set', 'daqp', 'piqp'")

@@ -9,6 +9,15 @@ from torch import Tensor
 from hocbf import ConfigError
 
 
+def as_number(owner: str, name: str, value: float) -> float:
+    """``value`` as a float, or a `ConfigError` naming the argument (`hocbf.registry.make` leaves a
+    plugin's own errors as they are)."""
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{owner} {name} must be a number, got {value!r}") from None
+
+
 def as_vector(owner: str, name: str, value: Sequence[float], dim: int) -> Tensor:
     """``value`` as a float64 tensor ``(dim,)``, or a `ConfigError` naming the argument."""
     try:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from hocbf.errors import ConfigError
+from hocbf.errors import SolverError
 from hocbf.qp import OPTIMAL, RELAXED, QPBackend, QPProblem, QPResult
 
 #: a violation below this, relative to the problem's scale, counts as none
@@ -50,7 +50,7 @@ class ActiveSetQP(QPBackend):
             x0 = torch.cat([k[bad], torch.zeros_like(b[bad])], 1)
             x, relaxed = _dual_active_set(C_r, d_r, x0, torch.isfinite(d_r))
             if not bool(relaxed.all()):
-                raise ConfigError("active-set found no solution of a relaxed QP, which always has one; "
+                raise SolverError("active-set found no solution of a relaxed QP, which always has one; "
                                   "check the box (lb <= ub) or use solver='daqp'")
             u = u.clone()
             u[bad] = x[:, :m]
@@ -152,4 +152,4 @@ def _search(C: Tensor, d: Tensor, x0: Tensor, valid: Tensor) -> tuple[Tensor, Te
         active = (active | join) & ~leave
         lam = torch.where(join, lp[:, None], torch.where(leave, 0.0, lam))
         p = torch.where(full, -1, p)
-    raise ConfigError("active-set hit its iteration limit; use solver='daqp'")
+    raise SolverError("active-set hit its iteration limit; use solver='daqp'")

@@ -7,7 +7,7 @@ from torch import Tensor
 
 from hocbf import Barrier, ConfigError
 
-from ._position import as_position, as_vector
+from ._position import as_number, as_position, as_vector
 
 
 class Circle(Barrier):
@@ -23,7 +23,8 @@ class Circle(Barrier):
         super().__init__()
         self.position = as_position("circle", position)
         self.center = as_vector("circle", "center", center, len(self.position))
-        if not float(radius) > 0:
+        radius = as_number("circle", "radius", radius)
+        if not radius > 0:
             raise ConfigError(f"circle radius must be > 0, got {radius!r}")
         self.radius = float(radius)
 

@@ -7,7 +7,7 @@ import daqp
 import numpy as np
 import torch
 
-from hocbf.errors import ConfigError
+from hocbf.errors import ConfigError, SolverError
 from hocbf.qp import OPTIMAL, RELAXED, Policy, QPBackend, QPProblem, QPResult
 
 from ._numpy_qp import as_array, bound_array
@@ -69,7 +69,7 @@ class DaqpQP(QPBackend):
             for j, i in enumerate(bad):
                 x, solved = self._solve_one(("relaxed", m, q, True), H, f[j], A_relaxed[j], upper[j], lower[j])
                 if not solved:
-                    raise ConfigError(
+                    raise SolverError(
                         f"DAQP did not solve the relaxed QP of state {i}, which always has a "
                         "solution; raise its iter_limit or use solver='piqp'"
                     )

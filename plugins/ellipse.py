@@ -8,7 +8,7 @@ from torch import Tensor
 
 from hocbf import Barrier, ConfigError
 
-from ._position import as_position, as_vector
+from ._position import as_number, as_position, as_vector
 
 
 class Ellipse(Barrier):
@@ -29,7 +29,8 @@ class Ellipse(Barrier):
             Q = torch.as_tensor(matrix, dtype=torch.float64)
             if Q.shape != (d, d) or not torch.allclose(Q, Q.T) or bool((torch.linalg.eigvalsh(Q) <= 0).any()):
                 raise ConfigError(f"ellipse matrix must be symmetric positive definite {d}x{d}, got {matrix!r}")
-            if not float(level) > 0:
+            level = as_number("ellipse", "level", level)
+            if not level > 0:
                 raise ConfigError(f"ellipse level must be > 0, got {level!r}")
             self.Q, self.level = Q, float(level)
         else:
@@ -38,7 +39,8 @@ class Ellipse(Barrier):
                 raise ConfigError(f"ellipse axes must be > 0, got {axes!r}")
             if d != 2 and angle:
                 raise ConfigError("ellipse angle applies to 2-D positions only")
-            c, s = torch.cos(torch.tensor(float(angle))), torch.sin(torch.tensor(float(angle)))
+            angle = as_number("ellipse", "angle", angle)
+            c, s = torch.cos(torch.tensor(angle)), torch.sin(torch.tensor(angle))
             R = torch.tensor([[c, -s], [s, c]], dtype=torch.float64) if d == 2 else torch.eye(d, dtype=torch.float64)
             self.Q, self.level = R @ torch.diag(ax**-2) @ R.T, 1.0
 

@@ -1,6 +1,7 @@
 """Nominal go-to-goal controllers: a heading controller for the unicycle, PD for the double integrator."""
 from __future__ import annotations
 
+import inspect
 import math
 from collections.abc import Sequence
 
@@ -8,6 +9,8 @@ import torch
 from torch import Tensor
 
 from hocbf import ConfigError, Controller, System
+
+from ._position import as_number
 
 
 def wrap(angle: Tensor) -> Tensor:
@@ -36,7 +39,7 @@ class HeadingController(Controller):
     def __init__(self, system: System, goal: Sequence[float] = (2.5, 2.5), k: float = 0.5) -> None:
         self.goal = torch.as_tensor(goal, dtype=torch.float64)
         L, r = (system_param("heading", system, p, "unicycle") for p in ("L", "r"))
-        self.gain = L / r * float(k)
+        self.gain = L / r * as_number("heading", "k", k)
 
     def __call__(self, x: Tensor, t: Tensor) -> Tensor:
         goal = self.goal.to(x)
@@ -52,7 +55,7 @@ class PDController(Controller):
     def __init__(self, system: System, goal: Sequence[float] = (2.5, 2.5), kp: float = 0.5, kd: float = 1.0) -> None:
         self.goal = torch.as_tensor(goal, dtype=torch.float64)
         self.mass = system_param("pd", system, "mass", "double integrator")
-        self.kp, self.kd = float(kp), float(kd)
+        self.kp, self.kd = as_number("pd", "kp", kp), as_number("pd", "kd", kd)
 
     def __call__(self, x: Tensor, t: Tensor) -> Tensor:
         return self.mass * (self.kp * (self.goal.to(x) - x[:, :2]) - self.kd * x[:, 2:])
@@ -63,9 +66,13 @@ def GoToGoal(system: System, goal: Sequence[float] = (2.5, 2.5), **gains: float)
     from .double_integrator import DoubleIntegrator
     from .unicycle import Unicycle
 
-    if isinstance(system, Unicycle):
-        return HeadingController(system, goal, **gains)
-    if isinstance(system, DoubleIntegrator):
-        return PDController(system, goal, **gains)
+    cls = HeadingController if isinstance(system, Unicycle) else PDController if isinstance(
+        system, DoubleIntegrator) else None
+    if cls is not None:
+        try:  # a gain the chosen controller lacks is the user's error (make checks only GoToGoal's own signature)
+            inspect.signature(cls).bind(system, goal, **gains)
+        except TypeError as exc:
+            raise ConfigError(f"go-to-goal ({cls.__name__} for {type(system).__name__}): {exc}") from None
+        return cls(system, goal, **gains)
     raise ConfigError(f"go-to-goal knows the unicycle and the double integrator, not {type(system).__name__}; "
                       "write a Controller plugin for it")

@@ -7,7 +7,7 @@ from torch import Tensor
 
 from hocbf import Barrier, ConfigError
 
-from ._position import as_position, as_vector
+from ._position import as_number, as_position, as_vector
 
 
 class MovingCircle(Barrier):
@@ -25,7 +25,8 @@ class MovingCircle(Barrier):
         self.position = as_position("moving-circle", position)
         self.center = as_vector("moving-circle", "center", center, len(self.position))
         self.velocity = as_vector("moving-circle", "velocity", velocity, len(self.position))
-        if not float(radius) > 0:
+        radius = as_number("moving-circle", "radius", radius)
+        if not radius > 0:
             raise ConfigError(f"moving-circle radius must be > 0, got {radius!r}")
         self.radius = float(radius)
 

@@ -8,7 +8,7 @@ import numpy as np
 import piqp
 import torch
 
-from hocbf.errors import ConfigError
+from hocbf.errors import ConfigError, SolverError
 from hocbf.qp import OPTIMAL, RELAXED, Policy, QPBackend, QPProblem, QPResult
 
 from ._numpy_qp import as_array, bound_array
@@ -76,7 +76,7 @@ class PiqpQP(QPBackend):
             if not solved and math.isinf(rho):  # PIQP may stall on a pure-violation QP: a heavy slack instead
                 x, solved = self._relaxed(k[i], A[i], b[i], w[i], lb[i], ub[i], 1e4)
             if not solved:
-                raise ConfigError(
+                raise SolverError(
                     f"PIQP did not solve the relaxed QP of state {i}, which always has a "
                     "solution; raise its max_iter, loosen eps_abs/eps_rel, or use solver='daqp'"
                 )

@@ -9,7 +9,7 @@ import qpsolvers
 import torch
 from torch import Tensor
 
-from hocbf.errors import ConfigError
+from hocbf.errors import ConfigError, SolverError
 from hocbf.qp import OPTIMAL, RELAXED, Policy, QPBackend, QPProblem, QPResult
 
 from ._numpy_qp import as_array
@@ -72,7 +72,7 @@ class QpsolversQP(QPBackend):
                     h.append(sign * bound[finite])
             x = self._solve_qp(P, np.r_[0.0 * k[i] if pure else -k[i], np.zeros(q)], np.vstack(G), np.concatenate(h))
             if x is None:
-                raise ConfigError(
+                raise SolverError(
                     f"qpsolvers' {self.solver!r} found no solution of the relaxed QP of state {i}, "
                     "which always has one; try another solver or other solver_options"
                 )

@@ -30,7 +30,8 @@ each row ``viol: (q,) = max(0, b − A u)`` (in the units of ``b``; 0 where OPTI
   rows it is the weight ``ρ/‖a_i‖²``).
 - ``2`` INFEASIBLE: the hard QP is infeasible and ``policy == HOCBF_QP_RAISE (2)``; ``u`` and ``viol``
   are still the least-violation ones, for the error message.
-- ``3`` (``FAILED``): the iteration limit was hit (not seen on any test problem; a caller should raise).
+- ``3`` (``FAILED``): the iteration limit was hit (not seen on any test problem; `solve` raises a
+  `hocbf.errors.SolverError`, as the torch `active-set` backend does).
 
 The box is hard under every policy. A row with ``a = 0`` is satisfied or violated whatever ``u``;
 parallel and duplicate rows are handled by the active set (a row whose normal lies in the span of the
@@ -50,6 +51,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from ..errors import ConfigError, SolverError
 from . import cbuild
 
 MAXM, MAXQ = 8, 16
@@ -478,14 +480,14 @@ def solve(k: np.ndarray, A: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.nd
     """``u: (B, m)``, ``status: (B,)`` and ``viol: (B, q)`` for ``k, lb, ub: (B, m)``, ``A: (B, q, m)``, ``b: (B, q)``."""
     B, q, m = A.shape
     if m > MAXM or q > MAXQ:
-        raise ValueError(f"the dense QP takes m <= {MAXM} controls and q <= {MAXQ} rows, got m={m}, q={q}")
+        raise ConfigError(f"the dense QP takes m <= {MAXM} controls and q <= {MAXQ} rows, got m={m}, q={q}")
     if policy not in POLICY_CODES:
-        raise ValueError(f"dense QP policy {policy!r} is not one of {tuple(POLICY_CODES)}")
+        raise ConfigError(f"dense QP policy {policy!r} is not one of {tuple(POLICY_CODES)}")
     data = [np.ascontiguousarray(np.broadcast_to(a, s), dtype=np.float64)
             for a, s in ((k, (B, m)), (A, (B, q, m)), (b, (B, q)), (lb, (B, m)), (ub, (B, m)))]
     u, viol, status = np.empty((B, m)), np.empty((B, q)), np.empty(B, dtype=np.int64)
     failed = build_batch().hocbf_dense_qp_batch(B, m, q, *(a.ctypes.data for a in data), POLICY_CODES[policy],
                                                 float(rho), u.ctypes.data, viol.ctypes.data, status.ctypes.data)
     if failed >= 0:
-        raise RuntimeError(f"the dense QP hit its iteration limit on state {failed}")
+        raise SolverError(f"the dense QP hit its iteration limit on state {failed}")
     return u, status, viol
