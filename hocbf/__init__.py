@@ -15,6 +15,7 @@ from .residual import Remainder, ResidualModel, ZeroResidual
 from .safety_filter import FilterResult, SafetyFilter
 from .simulate import Trajectory, rk4_step, simulate
 from .system import System
+from .actuator import ActuatedSystem, with_actuator  # noqa: F401 - a first-order actuator lag as a model
 from . import fastpath as _fastpath  # noqa: E402,F401 - registers the "fast" accelerator (hocbf.compiled)
 from .plant import ModelPlant, Plant, simulate_plant  # noqa: E402
 
