@@ -20,12 +20,13 @@ ENTRY_POINT_GROUP = "hocbf.accelerators"
 
 
 class FusedRollout(Protocol):
-    """A filter + RK4 step of one real system and ``dt`` fused; ``simulate`` hands it the rollout."""
+    """A filter + RK4 step of one real system and ``dt`` fused; the model plant hands it the rollout
+    (`hocbf.plant.ModelPlant.fused_rollout`)."""
 
-    def simulate(self, system: Any, x0: Tensor, dt: float, steps: int, t0: float, barriers: Sequence[Any],
+    def simulate(self, x0: Tensor, steps: int, t0: float, barriers: Sequence[Any],
                  goal: Callable[[Tensor], Tensor] | None, stop_on_goal: bool, tol: float,
                  check_start: bool) -> Any:
-        """The `Trajectory` that `hocbf.simulate` would return."""
+        """The `Trajectory` that `hocbf.simulate` of that system and ``dt`` would return."""
 
 
 class CompiledStep(Protocol):

@@ -17,7 +17,6 @@ from hocbf.plant import (ActuatorLag, Disturbance, MeasurementDelay, Measurement
 from hocbf.registry import make_solver, register, unregister
 from hocbf.safety_filter import SafetyFilter
 from hocbf.study import Study, parse_study, reproducible
-from hocbf.study import plants as study_plants
 from hocbf.study import runner
 
 DT = 0.2
@@ -37,12 +36,19 @@ def starts(n: int = 8) -> torch.Tensor:
     return torch.cat([xy, torch.full((n, 1), math.pi / 4, dtype=torch.float64)], 1)
 
 
-def test_model_plant_is_simulate_bit_for_bit():
+def step_loop(monkeypatch) -> None:
+    """Take the model plant's fused rollout away: `simulate_plant` steps it, the filter called step by step."""
+    monkeypatch.setattr(ModelPlant, "fused_rollout", Plant.fused_rollout)
+
+
+def test_model_plant_is_simulate_bit_for_bit(monkeypatch):
     nominal = make_system("unicycle")
     real = nominal.with_params(u=0.7)
     filt = unicycle_filter(nominal)
     goal = lambda x: (x[:, :2] - torch.tensor([2.5, 2.5], dtype=x.dtype)).abs().max(1).values <= 0.25  # noqa: E731
     ref = simulate(real, filt, starts(), DT, 300, goal=goal, stop_on_goal=True, tol=0.01)
+    assert [step for step in filt.compiled()._rollouts.values() if step is not None]  # the fused C rollout ran
+    step_loop(monkeypatch)
     got = simulate_plant(ModelPlant(real), filt, starts(), DT, 300, goal=goal, stop_on_goal=True, tol=0.01)
     for name in ("t", "x", "u", "h", "min_h", "safe", "steps", "infeasible", "reached_goal"):
         assert torch.equal(getattr(got, name), getattr(ref, name)), name
@@ -180,10 +186,7 @@ def study(**changes) -> Study:
 
 def test_model_plant_study_gives_todays_table_through_the_plant_loop(tmp_path, monkeypatch):
     today = study().run(tmp_path / "a", progress=False)
-    monkeypatch.setattr(study_plants, "is_bare_model", lambda plant: False)  # force simulate_plant everywhere
-    monkeypatch.setattr(runner, "is_bare_model", lambda plant: False)
-    import hocbf.study.training as training
-    monkeypatch.setattr(training, "is_bare_model", lambda plant: False)
+    step_loop(monkeypatch)  # the [plant] study steps its plant: filter, RK4 and bookkeeping call by call
     plant = study(plant={"name": "model"}).run(tmp_path / "b", progress=False)
     cols = [c for c in today.columns if not c.endswith("_seconds")]
     pd.testing.assert_frame_equal(plant[cols], today[cols])

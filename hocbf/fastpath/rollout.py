@@ -1,6 +1,7 @@
 """A rollout under a fast filter: the filter, the real system's RK4 step and the bookkeeping in C.
 
-`simulate_fused` is `hocbf.simulate` for a filter with a fused step, with the same semantics
+`simulate_fused` is the model plant's rollout (`hocbf.simulate`, `hocbf.plant.ModelPlant.fused_rollout`)
+for a filter with a fused step, with the same semantics
 (zero-order hold, goal freezing, per-state counters, the same errors); only the nominal
 controller, jets, chains, QP and RK4 run as one generated loop over states, and the per-step
 bookkeeping as two more C calls. The goal test stays in torch, and so does a learned residual whose
@@ -20,7 +21,8 @@ from torch import Tensor
 from ..barrier import Barrier
 from ..errors import NonFiniteError
 from ..goal import BoxGoal
-from ..simulate import Recorder, Trajectory, barrier_values, rk4_step
+from ..plant.model import rk4_step
+from ..plant.rollout import Recorder, Trajectory, barrier_values
 from ..system import System
 from .cbuild import BuildError
 from .codegen import Layout, StepSpec, c_kernel
@@ -38,6 +40,8 @@ class FusedStep:
     """The compiled filter + RK4 step of one (filter, real system, ``dt``), with its output layout."""
 
     fast: FastFilter
+    system: System
+    dt: float
     compiled: Any
     spec: StepSpec
     layout: Layout
@@ -51,11 +55,12 @@ class FusedStep:
         extra = self.fast._extra_inputs(self.compiled, x, t) if self.extra else ()
         return self.fn(x.shape[0], x.data_ptr(), t.data_ptr(), *[e.data_ptr() for e in extra], out.data_ptr())
 
-    def simulate(self, system: System, x0: Tensor, dt: float, steps: int, t0: float, barriers: Sequence[Barrier],
+    def simulate(self, x0: Tensor, steps: int, t0: float, barriers: Sequence[Barrier],
                  goal: Callable[[Tensor], Tensor] | None, stop_on_goal: bool, tol: float,
                  check_start: bool) -> Trajectory:
-        """`hocbf.simulate` of this step's filter on ``system`` (the `hocbf.compiled.FusedRollout` seam)."""
-        return simulate_fused(self, system, x0, dt, steps, t0, barriers, goal, stop_on_goal, tol, check_start)
+        """`hocbf.simulate` of this step's filter on its system (the `hocbf.compiled.FusedRollout` seam)."""
+        return simulate_fused(self, self.system, x0, self.dt, steps, t0, barriers, goal, stop_on_goal, tol,
+                              check_start)
 
     @property
     def extra(self) -> bool:
@@ -94,7 +99,7 @@ def fused_step(fast: FastFilter, system: System, dt: float) -> FusedStep | None:
     box_goal.argtypes = [ctypes.c_int64] * 2 + [ctypes.c_void_p, ctypes.c_int64] + [ctypes.c_void_p] * 5 + \
         [ctypes.c_int64]
     box_goal.restype = ctypes.c_int64
-    step = FusedStep(fast, compiled, spec, spec.layout(True), fn, record, commit, box_goal)
+    step = FusedStep(fast, system, float(dt), compiled, spec, spec.layout(True), fn, record, commit, box_goal)
     fast._rollouts[key] = step
     return step
 

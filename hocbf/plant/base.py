@@ -2,11 +2,17 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 from torch import Tensor
 
 from ..errors import ConfigError
 from ..system import System
+
+if TYPE_CHECKING:
+    from ..barrier import Barrier
+    from ..compiled import FusedRollout
 
 
 class Plant(ABC):
@@ -46,6 +52,11 @@ class Plant(ABC):
     @property
     def model(self) -> System | None:
         """The `System` this plant integrates exactly, or ``None``."""
+        return None
+
+    def fused_rollout(self, policy: Any, x0: Tensor, dt: float, barriers: Sequence[Barrier]) -> FusedRollout | None:
+        """A rollout of ``policy`` from ``x0`` that this plant runs itself (one generated loop, the same numbers as
+        `simulate_plant`'s steps), or ``None``: `simulate_plant` steps the plant. An optional capability."""
         return None
 
     @property

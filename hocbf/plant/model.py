@@ -1,13 +1,30 @@
 """The ``model`` plant: a `System` with parameters, RK4 with zero-order hold (what studies ran before plants)."""
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
 import torch
 from torch import Tensor
 
 from ..registry import make_system
-from ..simulate import rk4_step
 from ..system import System, check_batch
 from .base import Plant
+
+if TYPE_CHECKING:
+    from ..barrier import Barrier
+    from ..compiled import FusedRollout
+
+
+def rk4_step(system: System, x: Tensor, t: Tensor, u: Tensor, dt: float) -> Tensor:
+    """One RK4 step of ``x' = f + g u`` with ``u`` held: ``(B, n)``."""
+    k1 = system.dynamics(x, t, u)
+    k2 = system.dynamics(x + 0.5 * dt * k1, t + 0.5 * dt, u)
+    k3 = system.dynamics(x + 0.5 * dt * k2, t + 0.5 * dt, u)
+    k4 = system.dynamics(x + dt * k3, t + dt, u)
+    return x + dt / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
 
 
 class ModelPlant(Plant):
@@ -35,6 +52,19 @@ class ModelPlant(Plant):
 
     def disturb(self, dx: Tensor) -> None:
         self._x = self._x + dx
+
+    def fused_rollout(self, policy: Any, x0: Tensor, dt: float, barriers: Sequence[Barrier]) -> FusedRollout | None:
+        """The filter's fused filter + RK4 loop on this system (its accelerator's), where one applies: a filter
+        with a fused step, rolled out against its own barriers, float64 on the CPU, no residual with a history,
+        and this class's `step` (a subclass that changes it integrates something else)."""
+        make = getattr(policy, "fused_step", None)
+        if make is None or type(self).step is not ModelPlant.step or x0.dtype != torch.float64 or not x0.is_cpu:
+            return None
+        if any(getattr(res, "history", 0) for res in policy.residuals if res is not None):
+            return None  # a residual with a history: the step loop keeps it (the fused loop has no place for it)
+        if [id(b) for b in barriers] != [id(cbf.barrier) for cbf in policy.cbfs]:
+            return None
+        return make(self.system, dt)
 
     @property
     def state(self) -> Tensor:

@@ -1,20 +1,123 @@
-"""`simulate_plant`: a policy rolled out on a `Plant`, fed its measurements, judged on its true states."""
+"""The one rollout: a policy on a `Plant`, fed its measurements, judged on its true states (`simulate_plant`).
+
+`hocbf.simulate` is this loop on the model plant. A plant may offer a rollout of its own
+(`Plant.fused_rollout`: the model plant hands a fast filter's fused C loop over); the step loop
+runs wherever it offers none.
+"""
 from __future__ import annotations
 
 import math
 import numbers
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
+from typing import Literal
 
 import torch
 from torch import Tensor
 
 from ..barrier import Barrier
-from ..errors import ConfigError, ShapeError
+from ..errors import ConfigError, NonFiniteError, ShapeError
 from ..qp import OPTIMAL
 from ..residual import observe_histories, start_histories
-from ..simulate import Policy, Recorder, Trajectory, barrier_names, barrier_values
 from .base import Plant
+
+Policy = Callable[[Tensor, Tensor], Tensor]
+
+
+@dataclass
+class Trajectory:
+    """A batch of rollouts: ``t: (T+1,)``, ``x: (B, T+1, n)``, ``u: (B, T, m)``,
+    ``h: (B, T+1, q)`` (or ``None``), per state ``safe, reached_goal: (B,)`` bool,
+    ``min_h: (B,)``, ``steps, infeasible: (B,)`` int; ``tol`` is the safety tolerance; ``h_names``
+    names the q columns of ``h`` (a vector barrier gives several: ``box[x_max]``)."""
+
+    t: Tensor
+    x: Tensor
+    u: Tensor
+    h: Tensor | None
+    safe: Tensor
+    min_h: Tensor
+    reached_goal: Tensor
+    steps: Tensor
+    infeasible: Tensor
+    tol: float = 0.0
+    h_names: tuple[str, ...] = ()
+
+    @property
+    def batch(self) -> int:
+        return self.x.shape[0]
+
+    @property
+    def safe_rate(self) -> float:
+        return float(self.safe.double().mean())
+
+    def safe_within(self, tol: float) -> Tensor:
+        """``min h >= −tol`` per state: ``(B,)`` bool."""
+        return self.min_h >= -tol
+
+
+@dataclass
+class Recorder:
+    """The buffers a batched rollout fills: ``xs: (B, T+1, n)``, ``us: (B, T, m)``, ``hs: (B, T+1, q)``
+    (``None`` without barriers), per state ``active, reached: (B,)`` bool, ``n_steps, infeasible: (B,)``
+    int and ``min_h: (B,)`` (updated in place)."""
+
+    xs: Tensor
+    us: Tensor
+    hs: Tensor | None
+    active: Tensor
+    reached: Tensor
+    n_steps: Tensor
+    infeasible: Tensor
+    min_h: Tensor
+
+    @classmethod
+    def start(cls, x: Tensor, steps: int, m: int, q: int) -> Recorder:
+        """Empty buffers for ``steps`` steps from ``x: (B, n)`` (recorded as the first state)."""
+        (B, n), dtype = x.shape, x.dtype
+        rec = cls(torch.empty(B, steps + 1, n, dtype=dtype), torch.zeros(B, steps, m, dtype=dtype),
+                  torch.empty(B, steps + 1, q, dtype=dtype) if q else None, torch.ones(B, dtype=torch.bool),
+                  torch.zeros(B, dtype=torch.bool), torch.zeros(B, dtype=torch.long), torch.zeros(B, dtype=torch.long),
+                  torch.full((B,), float("inf"), dtype=dtype))
+        rec.xs[:, 0] = x
+        return rec
+
+    def observe(self, k: int, x: Tensor, t: Tensor, barriers: Sequence[Barrier],
+                goal: Callable[[Tensor], Tensor] | None, stop_on_goal: bool) -> None:
+        """Record step ``k`` at the states ``x: (B, n)``: the barriers' rows, ``min h`` and the goal."""
+        if barriers:
+            h = barrier_values(barriers, x, t)
+            self.hs[:, k] = h
+            self.min_h.copy_(torch.where(self.active, torch.minimum(self.min_h, h.min(1).values), self.min_h))
+        if goal is not None:
+            self.reached |= goal(x) & self.active
+            if stop_on_goal:
+                self.active &= ~self.reached
+
+    def trajectory(self, t0: float, dt: float, T: int, tol: float, h_names: Sequence[str] = ()) -> Trajectory:
+        """The `Trajectory` of the first ``T`` steps (``h_names``: the columns of ``h``)."""
+        B, dtype = self.xs.shape[0], self.xs.dtype
+        barriers = self.hs is not None
+        min_h = self.min_h if barriers else torch.full((B,), float("nan"), dtype=dtype)
+        return Trajectory(
+            t=t0 + dt * torch.arange(T + 1, dtype=dtype), x=self.xs[:, : T + 1], u=self.us[:, :T],
+            h=self.hs[:, : T + 1] if barriers else None,
+            safe=min_h >= -tol if barriers else torch.ones(B, dtype=torch.bool), min_h=min_h,
+            reached_goal=self.reached, steps=self.n_steps, infeasible=self.infeasible, tol=tol, h_names=tuple(h_names))
+
+
+def barrier_values(barriers: Sequence[Barrier], x: Tensor, t: Tensor) -> Tensor:
+    """Every barrier's rows at ``x: (B, n)`` side by side: ``(B, q)`` (a vector barrier gives several)."""
+    return torch.cat([bar.h(x, t).reshape(x.shape[0], -1) for bar in barriers], 1)
+
+
+def barrier_names(barriers: Sequence[Barrier], x: Tensor, t: Tensor) -> list[str]:
+    """The names of the columns of `barrier_values` (one call of each ``h`` at ``x``)."""
+    names = []
+    for bar in barriers:
+        h = bar.h(x, t)
+        names += bar.row_names(h.shape[1] if h.dim() == 2 else None)
+    return names
 
 
 @dataclass
@@ -30,40 +133,71 @@ class PlantTrajectory(Trajectory):
         """The same rollouts as the controller measured them (what learning may use)."""
         return replace(self, x=self.y, h=self.h_y)
 
+    def of_states(self) -> Trajectory:
+        """The plain `Trajectory` of the true states (what `hocbf.simulate` returns)."""
+        return Trajectory(**{f.name: getattr(self, f.name) for f in fields(Trajectory)})
+
+
+def check_steps(what: str, dt: float, steps: int) -> None:
+    """Refuse a time step that is not ``0 < dt < inf`` or a step count that is not an integer ``>= 0``."""
+    if not 0 < dt < math.inf or isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 0:
+        raise ConfigError(f"{what} needs a time step dt > 0 and an integer steps >= 0, got dt={dt!r}, steps={steps!r}")
+
+
+def filter_of(policy: Policy):
+    """``policy`` when it is a safety filter (``filter`` and ``cbfs``: its QP statuses are counted), else ``None``."""
+    return policy if hasattr(policy, "filter") and hasattr(policy, "cbfs") else None
+
 
 def simulate_plant(plant: Plant, policy: Policy, x0: Tensor, dt: float, steps: int, t0: float = 0.0,
                    barriers: Sequence[Barrier] | None = None, goal: Callable[[Tensor], Tensor] | None = None,
-                   stop_on_goal: bool = False, tol: float = 0.0, check_start: bool = True) -> PlantTrajectory:
-    """`hocbf.simulate` on a `Plant`: ``policy(y, t)`` on the measurements, safety and the goal on the true state.
+                   stop_on_goal: bool = False, tol: float = 0.0, check_start: bool = True, *,
+                   on_nonfinite: Literal["freeze", "raise"] = "freeze") -> PlantTrajectory:
+    """Roll ``policy(y, t)`` out on ``plant`` from ``x0: (B, n)`` for ``steps`` steps of ``dt``: the policy sees the
+    measurements ``y``, safety and the goal are judged on the true states.
 
-    A rollout whose plant state turns NaN/inf is frozen at its last finite state and marked in ``nonfinite``;
-    the others go on. With a bare ``model`` plant and a policy without a fused step this gives `simulate`'s
-    numbers bit for bit.
+    ``policy`` is any ``(y, t) → u``; a `SafetyFilter`'s QP statuses are counted per state, and ``barriers``
+    default to its own. With ``stop_on_goal`` a state freezes once ``goal(x)`` holds, and the loop ends when every
+    state has. A rollout whose plant state turns NaN/inf is frozen at its last finite state and marked in
+    ``nonfinite`` (``on_nonfinite="freeze"``), or raises `NonFiniteError` naming it (``"raise"``: `hocbf.simulate`).
+    Where the plant offers a rollout of its own (`Plant.fused_rollout`) that runs instead, with the same numbers;
+    the model plant's (a fast filter's fused C loop) raises on NaN/inf either way.
     """
     if not isinstance(x0, Tensor) or x0.ndim != 2 or x0.shape[1] != plant.state_dim:
         raise ShapeError(f"x0 must be a float tensor of shape (B, {plant.state_dim}) for plant {plant.name!r}")
-    if not 0 < dt < math.inf or isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 0:
-        raise ConfigError(f"simulate_plant needs dt > 0 and an integer steps >= 0, got dt={dt!r}, steps={steps!r}")
-    filt = policy if hasattr(policy, "filter") and hasattr(policy, "cbfs") else None
+    check_steps("simulate_plant", dt, steps)
+    if on_nonfinite not in ("freeze", "raise"):
+        raise ConfigError(f"simulate_plant on_nonfinite must be 'freeze' or 'raise', got {on_nonfinite!r}")
+    filt = filter_of(policy)
     if barriers is None and filt is not None:
         barriers = [cbf.barrier for cbf in filt.cbfs]
     barriers = list(barriers or [])
+    B = x0.shape[0]
+    fused = plant.fused_rollout(policy, x0, dt, barriers)
+    if fused is not None:
+        traj = fused.simulate(x0, steps, t0, barriers, goal, stop_on_goal, tol, check_start)
+        plant.reset(traj.x[:, -1], float(traj.t[-1]))  # the plant ends where its rollout did
+        return PlantTrajectory(**vars(traj), y=traj.x, h_y=traj.h, nonfinite=torch.zeros(B, dtype=torch.bool))
     y = plant.reset(x0, t0)
+    exact = y is plant.state  # the plant measures its state itself (the model plant): y is x, stored once
     x, t = plant.state.clone(), plant.t.clone()
+    y = x if exact else y
     if filt is not None and check_start:
         filt.check_start(y, t)
     names = barrier_names(barriers, x, t) if barriers else []
     rec = Recorder.start(x, steps, plant.control_dim, len(names))
-    ys = rec.xs.clone()
-    ys[:, 0] = y
-    hs_y = rec.hs.clone() if rec.hs is not None else None
-    bad = torch.zeros(x0.shape[0], dtype=torch.bool)
+    ys = hs_y = None  # the measurements and the barriers at them, once they differ from the states
+    bad = torch.zeros(B, dtype=torch.bool)
     start_histories(policy, y)
     active, T = rec.active, steps
     for k in range(steps + 1):
         rec.observe(k, x, t, barriers, goal, stop_on_goal)
-        if barriers:
-            hs_y[:, k] = barrier_values(barriers, y, t)
+        if not exact and ys is None:
+            ys, hs_y = rec.xs.clone(), None if rec.hs is None else rec.hs.clone()
+        if ys is not None:
+            ys[:, k] = y
+            if barriers:
+                hs_y[:, k] = barrier_values(barriers, y, t)
         if k == steps or not bool(active.any()):
             T = k
             break
@@ -76,15 +210,23 @@ def simulate_plant(plant: Plant, policy: Policy, x0: Tensor, dt: float, steps: i
         observe_histories(policy, y, u)
         y_next = plant.step(u, dt)
         x_next = plant.state
-        lost = active & ~(torch.isfinite(x_next).all(1) & torch.isfinite(y_next).all(1))
+        exact = exact and y_next is x_next
+        finite = torch.isfinite(x_next).all(1) if y_next is x_next else (
+            torch.isfinite(x_next).all(1) & torch.isfinite(y_next).all(1))
+        lost = active & ~finite
+        if on_nonfinite == "raise" and bool(lost.any()):
+            i = int(torch.nonzero(lost)[0])
+            name = plant.model.name if plant.model is not None else plant.name
+            raise NonFiniteError(f"simulation of {name} became NaN/inf at step {k}, state {i} "
+                                 f"(x = {x[i].tolist()}, u = {u[i].tolist()}): check f, g and the policy")
         bad |= lost
         active &= ~lost
         x = torch.where(active[:, None], x_next, x)
-        y = torch.where(active[:, None], y_next, y)
+        y = x if exact else torch.where(active[:, None], y_next, y)
         rec.n_steps += active.long()
         rec.us[:, k] = torch.where(active[:, None], u, rec.us[:, k])
         t = t + dt
-        rec.xs[:, k + 1], ys[:, k + 1] = x, y
+        rec.xs[:, k + 1] = x
     traj = rec.trajectory(t0, dt, T, tol, names)
-    return PlantTrajectory(**vars(traj), y=ys[:, : T + 1], h_y=None if hs_y is None else hs_y[:, : T + 1],
-                           nonfinite=bad)
+    return PlantTrajectory(**vars(traj), y=traj.x if ys is None else ys[:, : T + 1],
+                           h_y=traj.h if ys is None or hs_y is None else hs_y[:, : T + 1], nonfinite=bad)

@@ -73,8 +73,3 @@ def build_plant(config: StudyConfig, cell: Cell, nominal: System, real: System) 
     plant = wrap(base, **wrappers)
     check_dims(plant, nominal)
     return plant
-
-
-def is_bare_model(plant: Plant) -> bool:
-    """Whether ``plant`` is the model plant without wrappers (rolled out by `hocbf.simulate`, as before plants)."""
-    return type(plant) is ModelPlant

@@ -25,7 +25,7 @@ from .config import Cell, StudyConfig, load_study
 from .executors import Executor, make_executor
 from .interrupt import graceful_stop
 from .methods import METHODS, Training
-from .plants import NO_MODEL, axis_value, is_bare_model
+from .plants import NO_MODEL, axis_value
 from .progress import progress_bar
 from .scene import Scene, build_scene
 from .training import Trained, train, train_config
@@ -72,12 +72,13 @@ def evaluation_starts(scene: Scene) -> torch.Tensor:
 
 
 def rollout(scene: Scene, policy: Callable, x0: torch.Tensor) -> Trajectory:
-    """All starts ``x0: (N, n)`` of one method in one batched simulation of the real system."""
+    """All starts ``x0: (N, n)`` of one method in one batched rollout on the cell's plant (a study without
+    ``[plant]``: `simulate` of the real system, which is the model plant's rollout)."""
     cfg = scene.config
-    bare = scene.plant is None or is_bare_model(scene.plant)  # as before plants: the fused fast path may run
+    plant = scene.plant if cfg.plant is not None else None
     with torch.no_grad():
-        return (simulate if bare else simulate_plant)(
-            scene.real if bare else scene.plant, policy, x0, cfg.integration.dt, cfg.integration.steps,
+        return (simulate if plant is None else simulate_plant)(
+            scene.real if plant is None else plant, policy, x0, cfg.integration.dt, cfg.integration.steps,
             t0=cfg.integration.t0, barriers=scene.barriers, goal=scene.goal,
             stop_on_goal=cfg.integration.stop_on_goal and scene.goal is not None,
             tol=cfg.evaluation.tolerance, check_start=False)

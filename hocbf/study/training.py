@@ -12,7 +12,7 @@ from typing import Any
 from ..errors import ConfigError
 from ..residual import ResidualModel
 from .methods import Training
-from .plants import is_bare_model, train_changes
+from .plants import train_changes
 from .scene import Scene, refuse_huge
 
 
@@ -144,7 +144,7 @@ def train(scene: Scene, training: Training) -> Trained:
 
     cfg = train_config(scene, training)
     start = time.perf_counter()
-    real = scene.real if scene.plant is None or is_bare_model(scene.plant) else scene.plant
+    real = scene.plant if scene.config.plant is not None and scene.plant is not None else scene.real
     result = train_residuals(real, scene.nominal_filter, scene.train_sampler, cfg, goal=scene.goal,
                              t0=scene.config.integration.t0)
     seconds = float(getattr(result, "seconds", time.perf_counter() - start))
