@@ -22,10 +22,6 @@ from .system import System, check_batch
 
 #: ``SafetyFilter(fast=...)``: ``"auto"``, ``True`` or ``False``
 FastMode = Union[bool, Literal["auto"]]
-#: under ``fast="auto"`` the first calls run autodiff (a set-up costs about 50 autodiff calls of one
-#: state), unless a batch has at least `AUTO_BATCH` states; `simulate` and `describe` set up at once
-AUTO_WARMUP_CALLS = 2
-AUTO_BATCH = 1000
 
 
 @dataclass
@@ -62,11 +58,11 @@ class SafetyFilter:
         policy: the infeasibility policy (``"slack"``, ``"raise"``) of a solver given by name
             (``None``: the backend's default); with an instance it must equal the instance's.
         fast: ``"auto"``: the step runs as generated code (the ``"fast"`` accelerator,
-            `hocbf.fastpath`) wherever it agrees with autodiff to 1e-9 on sample states at set-up
-            (once the filter is used enough to repay the set-up: its third call, a batch of
-            `AUTO_BATCH` states, `simulate` or `describe`; calls before run autodiff), else
-            autodiff with one `FastPathWarning` saying why; ``True``: the same from the first
-            call, and an error when no accelerator is registered; ``False``: autodiff only.
+            `hocbf.fastpath`) wherever it agrees with autodiff to 1e-9 on sample states, else
+            autodiff with one `FastPathWarning` saying why. The engine is chosen once, on the
+            first call (or `describe`, or `simulate`): traced, validated and built then, so every
+            call's answer comes from the same engine, whatever the call history; ``True``: the
+            same, and an error when no accelerator is registered; ``False``: autodiff only.
     """
 
     def __init__(self, system: System, cbfs: HOCBF | Sequence[HOCBF], controller: Controller | None = None,
@@ -97,7 +93,6 @@ class SafetyFilter:
         self.residuals = self._check_residuals(residuals)
         self.fast: FastMode = fast
         self._step: CompiledStep | None = None
-        self._calls = 0
 
     def _check_residuals(self, residuals) -> list[ResidualModel | None]:
         if residuals is None:
@@ -160,10 +155,6 @@ class SafetyFilter:
         """The compiled step's result, or ``None`` where autodiff runs."""
         if self.fast is False or not (isinstance(x, Tensor) and isinstance(t, Tensor)):
             return None  # the compiled step checks shapes and dtypes itself, else autodiff
-        if self.fast == "auto" and self._step is None:
-            self._calls += 1
-            if self._calls <= AUTO_WARMUP_CALLS and not (x.dim() == 2 and x.shape[0] >= AUTO_BATCH):
-                return None
         step = self.compiled()
         return None if step is None else step.run(x, t, u_nominal, solve)
 

@@ -47,13 +47,30 @@ def test_default_filter_is_generated_fused_and_equals_autodiff():
     default, reference = SafetyFilter(sys, [cbf], ctrl), SafetyFilter(sys, [cbf], ctrl, fast=False)
     assert default.solver.name == "closed-form" and default.fast == "auto"
     assert "not set up yet" in repr(default)  # nothing traced in __init__
-    for B in (1, 50, 1, 1):  # the third call sets up the generated code
+    for B in (1, 50, 1, 1):  # the first call sets up the generated code, every call runs it
         x, t = batch(3, B, seed=B)
         same(default.filter(x, t), reference.filter(x, t))
     assert default._step is not None and default._step.active
     text = default._step.describe()
     assert "rows: generated" in text and "QP: fused" in text and text in repr(default)
     assert "rows: autodiff" in reference.describe() and "fast=False" in reference.describe()
+
+
+def test_auto_chooses_the_engine_on_the_first_call_and_describe_names_it():
+    from hocbf.fastpath.result import FusedResult
+
+    sys, cbf, ctrl = unicycle_parts()
+    x, t = batch(3, 5, seed=7)
+    filt = SafetyFilter(sys, [cbf], ctrl)
+    first = filt.filter(x, t)
+    assert isinstance(first, FusedResult) and filt._step.traces == 1  # traced, validated, built and run: call 1
+    same(first, SafetyFilter(sys, [cbf], ctrl, fast=False).filter(x, t))  # to the validation tolerance
+    text = filt.describe()
+    assert "rows: generated" in text and "QP: fused" in text
+    told = SafetyFilter(sys, [cbf], ctrl)
+    assert told.describe() == text  # named before any call: the engine the first call then runs
+    same(told.filter(x, t), first, tol=0)
+    assert filt._step.traces == told._step.traces == 1
 
 
 def test_several_rows_default_to_active_set_with_generated_rows():
@@ -126,7 +143,7 @@ def test_given_actions_are_filtered_without_a_controller(fast):
 
     want = SafetyFilter(sys, [cbf], Replay(), fast=False).filter(x, t)
     bare, with_ctrl = SafetyFilter(sys, [cbf], fast=fast), SafetyFilter(sys, [cbf], ctrl, fast=fast)
-    for _ in range(3):  # under "auto", the third call runs the generated code
+    for _ in range(2):  # under "auto", the first call sets up the generated code, every call runs it
         same(bare.filter(x, t, u_nominal=u_policy), want)
         torch.testing.assert_close(bare(x, t, u_nominal=u_policy), want.u, atol=1e-9, rtol=1e-9)
         same(with_ctrl.filter(x, t, u_nominal=u_policy), want)  # with a controller, u_nominal replaces it

@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 import torch
 from torch import Tensor
 
-from ..errors import ConfigError
+from ..errors import ConfigError, NonFiniteError, ShapeError, UserCodeError
 from ..params import RunTimeParams
 from ..safety_filter import FilterResult
 from ..solver_choice import chosen_by_auto
@@ -230,7 +230,11 @@ class FastFilter:
                 return None
         elif given:
             return None  # no controller and no u_nominal: the autodiff filter raises the error
-        kernel = self._ensure(given)
+        try:
+            kernel = self._ensure(given)
+        except (ShapeError, NonFiniteError, UserCodeError):  # the user's code failed at the trace's one state:
+            # the autodiff filter names it at this batch
+            return None
         if kernel is None:
             return None
         spec, B = kernel.spec, x.shape[0]
