@@ -82,7 +82,7 @@ def test_deterministic_under_the_seed():
     assert a.margins == b.margins and a.rmse == b.rmse
     assert np.array_equal(a.buffer.rows()["x"].numpy(), b.buffer.rows()["x"].numpy())
     c = train_residuals(real, filt, unicycle_starts, TrainConfig(**{**cfg.to_dict(), "seed": 1}), goal=GOAL)
-    assert not torch.equal(c.residuals[0].net[0].weight, a.residuals[0].net[0].weight)
+    assert not torch.equal(next(c.residuals[0].net.parameters()), next(a.residuals[0].net.parameters()))
     assert torch.get_num_threads() >= 1 and not torch.are_deterministic_algorithms_enabled()  # restored
 
 

@@ -63,6 +63,8 @@ def dense_network(res: ResidualModel, relative_degree: int, m: int) -> DenseNetw
         res, margin = res.model, False
     if type(res) is not MLPResidual:
         return f"residual {type(res).__name__} is not an MLPResidual"
+    if res.members > 1:
+        return f"an ensemble of {res.members} networks is not fused (its margin is the members' spread)"
     if res.activation not in ACTIVATIONS:
         return f"activation {res.activation!r} is not fused (only {sorted(ACTIVATIONS)})"
     linears = [mod for mod in res.net if isinstance(mod, torch.nn.Linear)]
@@ -89,7 +91,7 @@ def versions(res: ResidualModel | None) -> tuple:
     from ..learning.mlp import MLPResidual, WithoutMargin
 
     model = res.model if isinstance(res, WithoutMargin) else res
-    if type(model) is not MLPResidual:
+    if type(model) is not MLPResidual or model.members > 1:
         return ()
     return (model.use_margin, *((id(v), v._version) for v in (*model.parameters(), *model.buffers())))
 

@@ -21,6 +21,8 @@ _EXPORTS = {
     "save_residuals": "checkpoint", "load_residuals": "checkpoint", "save_residual": "checkpoint",
     "load_residual": "checkpoint",
     "fit_log": "fit", "read_log": "fit",
+    "EnsembleNet": "ensemble",
+    "LearningWarning": "trust", "Finding": "trust", "model_checks": "trust",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -11,6 +11,7 @@ import json
 import math
 import os
 import tempfile
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,7 @@ from hocbf.system import System
 from .features import Features, StateFeatures
 from .history import HistoryResidual
 from .mlp import MLPResidual
+from .trust import LearningWarning
 
 FORMAT = "hocbf.residuals"
 VERSION = 1
@@ -182,7 +184,8 @@ def load_residuals(path: str | os.PathLike, cbfs: HOCBF | Sequence[HOCBF] | None
             past = {"history": cfg["history"], "state_dim": cfg["state_dim"]} if cfg.get("history") else {}
             model = (HistoryResidual if past else MLPResidual)(
                 cfg["relative_degree"], cfg["control_dim"], cfg["in_dim"], features=feats, orders=cfg["orders"],
-                hidden=cfg["hidden"], activation=cfg["activation"], dtype=cfg["dtype"], meta=meta, **past)
+                hidden=cfg["hidden"], activation=cfg["activation"], dtype=cfg["dtype"], meta=meta,
+                members=cfg.get("members", 1), **past)
             model.load_state_dict(entry["state_dict"])
             _check_values(path, i, entry["state_dict"], cfg)
             n = system.state_dim if system is not None else meta.get("state_dim")
@@ -192,6 +195,11 @@ def load_residuals(path: str | os.PathLike, cbfs: HOCBF | Sequence[HOCBF] | None
             raise
         except (IndexError, KeyError, RuntimeError, TypeError, ValueError) as exc:
             raise CheckpointError(f"{path} residual {i} does not match its own config: {exc}") from exc
+        if "members" not in cfg:
+            warnings.warn(f"{path} residual {i} is a single-network checkpoint (written before ensembles): it loads "
+                          "as one network with a constant margin; it lacks the ensemble's spread, so its margin does "
+                          "not adapt to the state and it cannot fall back to the nominal row off its data. Retrain "
+                          "(TrainConfig.ensemble) for those", LearningWarning, stacklevel=2)
         model.use_margin = cfg.get("use_margin", True)
         model.margin_calibration, model.training_rows = cfg.get("margin_calibration"), cfg.get("training_rows")
         out.append(model)

@@ -29,7 +29,8 @@ from .buffer import ReplayBuffer
 from .checkpoint import save_residuals
 from .history import history_rows
 from .targets import Targets, differentiate
-from .trainer import TrainConfig, finish, fit_residual, new_residual, training_context
+from .trainer import TrainConfig, finish, fit_residual, new_residual, set_trust_level, training_context
+from .trust import model_checks, model_findings, warn
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -286,10 +287,15 @@ def fit_log(log: str | os.PathLike | pd.DataFrame, system: System | SafetyFilter
         models = []
         for i, cbf in enumerate(cbfs):
             model = new_residual(cbf, config, config.seed + 1000 * (i + 1))
-            fit_residual(model, cbf, buffer.rows(i, train_ids), fitted, seed=config.seed)
+            rows = buffer.rows(i, train_ids)
+            fit_residual(model, cbf, rows, fitted, seed=config.seed)
+            set_trust_level(model, rows)
             models.append(model)
         rmse, margins = finish(cbfs, models, buffer, calib, config)
+        checks = [model_checks(cbf, m, buffer.rows(i, calib)) for i, (cbf, m) in enumerate(zip(cbfs, models))]
+    warn(f"fit_log of {Path(str(log)).name if not hasattr(log, 'columns') else 'a table'}",
+         [f for cbf, c in zip(cbfs, checks) for f in model_findings(c, cbf.barrier.name)])
     extra = {"source": "fit_log", "rows": len(buffer), "rmse": rmse, "margins": margins, "config": config.to_dict(),
-             "diff_windows": windows,
+             "diff_windows": windows, "trust": checks,
              "epochs": passes}
     return save_residuals(out, models, extra)

@@ -20,28 +20,32 @@ from torch import Tensor, nn
 from hocbf.errors import ConfigError, ShapeError
 
 
-def corrected_derivatives(model: nn.Module, batch: dict[str, Tensor]) -> Tensor:
-    """The model's prediction of the measured ``h^(1) … h^(r)``: ``(B, r)`` (see the module docstring)."""
+def corrected_derivatives(model: nn.Module, batch: dict[str, Tensor], members: bool = False) -> Tensor:
+    """The model's prediction of the measured ``h^(1) … h^(r)``: ``(B, r)`` (see the module docstring);
+    ``members``: each ensemble member's, ``(K, B, r)`` (a model with ``member_remainders``)."""
     x, u, targets = batch["x"], batch["u"], batch["targets"]
     B, r = targets.shape
     t = batch.get("t")
     t = torch.zeros(B, dtype=x.dtype, device=x.device) if t is None else t
     history = batch.get("history")
-    out = model(x, t) if history is None else model(x, t, history)
-    delta, sigma = (out.delta, out.sigma) if hasattr(out, "delta") else out
-    if delta.shape != (B, r) or sigma.shape != u.shape:
+    if members:
+        delta, sigma = model.member_remainders(x, t, history)
+    else:
+        out = model(x, t) if history is None else model(x, t, history)
+        delta, sigma = (out.delta, out.sigma) if hasattr(out, "delta") else out
+    if delta.shape[-2:] != (B, r) or sigma.shape[-2:] != u.shape:
         raise ShapeError(f"the residual model returned delta {tuple(delta.shape)} and sigma {tuple(sigma.shape)}; "
                          f"expected {(B, r)} and {tuple(u.shape)} for targets {(B, r)} and u {tuple(u.shape)}")
     nominal = batch.get("nominal")
     gain = batch.get("gain")
     pred = delta if nominal is None else nominal.to(delta) + delta
     effective = sigma if gain is None else gain.to(sigma) + sigma
-    top = pred[:, r - 1] + (effective * u.to(sigma)).sum(-1)
-    lower = pred[:, : r - 1]
+    top = pred[..., r - 1] + (effective * u.to(sigma)).sum(-1)
+    lower = pred[..., : r - 1]
     u_lower = batch.get("u_lower")
     if u_lower is not None:
-        lower = lower + (effective[:, None, :] * u_lower.to(sigma)).sum(-1)
-    return torch.cat([lower, top[:, None]], dim=1)
+        lower = lower + (effective[..., None, :] * u_lower.to(sigma)).sum(-1)
+    return torch.cat([lower, top[..., None]], dim=-1)
 
 
 class ResidualLearner(L.LightningModule):
@@ -86,14 +90,16 @@ class ResidualLearner(L.LightningModule):
         return torch.as_tensor(scale).to(like)
 
     def forward(self, batch: dict[str, Tensor]) -> Tensor:
-        """Corrected ``h^(1..r)`` ``(B, r)``."""
-        return corrected_derivatives(self.model, batch)
+        """Corrected ``h^(1..r)`` ``(B, r)`` (an ensemble: every member's, ``(K, B, r)``)."""
+        members = int(getattr(self.model, "members", 1)) > 1 and hasattr(self.model, "member_remainders")
+        return corrected_derivatives(self.model, batch, members=members)
 
     def _step(self, batch: dict[str, Tensor], stage: str) -> Tensor:
         pred = self(batch)
         targets = batch["targets"].to(pred)
         r = targets.shape[1]
-        mse = ((pred - targets) ** 2).mean(0)  # (r,)
+        err = (pred - targets) ** 2  # (B, r), or (K, B, r): each member fits on its own
+        mse = err.mean(-2).reshape(-1, r).mean(0)  # (r,)
         orders = self.loss_orders(r)
         scaled = mse[orders] / self.loss_scale(r, mse)[orders] ** 2
         loss = scaled.mean()

@@ -15,6 +15,12 @@ probability ``n/(n+1)`` only. `Calibration` reports that achieved level next to 
 coverage on the held-out data, ``exceeded``: the fraction of all held-out rows (near the boundary or not)
 whose constraint error is larger than ``ε``. With noisy measurements the "measured" side of that error holds
 the differentiation's noise too, so ``exceeded`` counts rows where model error plus target noise pass ``ε``.
+
+An ensemble residual (``members > 1``) is calibrated **locally adaptively**: the scores are the errors
+divided by the ensemble's spread ``s(x)`` at their rows, and the margin at a state is ``κ·s(x)`` with ``κ``
+the conformal quantile of those normalized scores. ``s`` is fixed before calibration (trained on other
+trajectories), so the same exchangeability argument gives the same finite-sample coverage, while the margin
+is wide only where the members disagree (Lei et al. 2018, "locally weighted" split conformal).
 """
 from __future__ import annotations
 
@@ -56,6 +62,7 @@ class Calibration:
     achieved: float
     exceeded: float = math.nan
     heldout: int = 0
+    kappa: float = math.nan
 
     @property
     def short(self) -> bool:
@@ -139,6 +146,20 @@ def _check_coverage(n: int, quantile: float, achieved: float, policy: str, what:
     warnings.warn(message, CoverageWarning, stacklevel=3)
 
 
+def spread_of(residual: ResidualModel | None) -> Any:
+    """The ensemble behind ``residual`` (a `WithoutMargin` view unwrapped) when it has a spread, else ``None``."""
+    model = getattr(residual, "model", residual)
+    return model if int(getattr(model, "members", 1)) > 1 and hasattr(model, "uncertainty") else None
+
+
+@torch.no_grad()
+def effective_spread(model: Any, x: Tensor, t: Tensor, history: Tensor | None = None) -> Tensor:
+    """The spread the margin multiplies, ``min(s(x), FADE·s_trust)``: ``(N,)``."""
+    from .ensemble import capped
+
+    return capped(model.uncertainty(x, t, history), model.trust_level)
+
+
 def calibrate_margin(cbf: HOCBF, residual: ResidualModel | None, rows: dict[str, Tensor], quantile: float = 0.95,
                      near: float = 0.25, scope: str = "trajectory", policy: str = "warn") -> float:
     """``ε >= 0``: the conformal ``quantile`` of the constraint error near the boundary (`margin_calibration`)."""
@@ -171,6 +192,10 @@ def margin_calibration(cbf: HOCBF, residual: ResidualModel | None, rows: dict[st
     past = rows.get("history")
     errors = constraint_errors(cbf, residual, pick["x"], pick["t"], pick["u"], pick["h"], pick["targets"], u_lower,
                                None if past is None else past[idx])
+    ensemble = spread_of(residual)
+    if ensemble is not None:  # locally adaptive: |error| / s(x)
+        scale = effective_spread(ensemble, pick["x"], pick["t"], None if past is None else past[idx])
+        errors = errors / scale
     if scope == "trajectory":
         if "trajectory" not in rows:
             raise ConfigError("margin scope 'trajectory' needs a trajectory column in the calibration rows")
@@ -186,5 +211,11 @@ def margin_calibration(cbf: HOCBF, residual: ResidualModel | None, rows: dict[st
     rank, achieved = conformal_rank(errors.numel(), quantile)
     every = constraint_errors(cbf, residual, rows["x"], rows["t"], rows["u"], h, rows["targets"], rows.get("u_lower"),
                               past)
-    exceeded = float((every > eps).double().mean())
-    return Calibration(eps, int(errors.numel()), int(k), scope, float(quantile), rank, achieved, exceeded, n)
+    if ensemble is None:
+        exceeded = float((every > eps).double().mean())
+        return Calibration(eps, int(errors.numel()), int(k), scope, float(quantile), rank, achieved, exceeded, n)
+    margins = eps * effective_spread(ensemble, rows["x"], rows["t"], past)  # κ·s(x) per held-out row
+    exceeded = float((every > margins).double().mean())
+    typical = float(margins[idx].median())  # the margin's size near the boundary, for tables
+    return Calibration(typical, int(errors.numel()), int(k), scope, float(quantile), rank, achieved, exceeded, n,
+                       kappa=eps)

@@ -10,6 +10,7 @@ from torch import Tensor, nn
 from hocbf.errors import ConfigError
 from hocbf.residual import Orders, Remainder, ResidualModel, WithoutMargin
 
+from .ensemble import EnsembleNet, capped, chain_weights, check_members, spread, trust_weight
 from .features import Features, StateFeatures, default_features
 
 if TYPE_CHECKING:
@@ -34,6 +35,11 @@ class MLPResidual(ResidualModel):
     ``margin_calibration`` (`hocbf.learning.margin.Calibration.to_dict`) says what it rests on and
     ``training_rows`` how many rows the last fit used (both ``None`` until set, both saved).
 
+    ``members = K > 1``: an ensemble of ``K`` networks (`hocbf.learning.ensemble`). The remainder is their
+    mean; their spread ``s(x)`` gives the margin ``κ·min(s, 2·s_trust)`` (``kappa``, calibrated
+    conformally on ``|error| / s``) and the trust ``λ(x)``: past the training data's spread level
+    ``s_trust`` the remainder fades to zero, leaving the nominal constraint with the margin.
+
     Args:
         relative_degree: ``r`` of the barrier.
         control_dim: ``m``.
@@ -44,12 +50,15 @@ class MLPResidual(ResidualModel):
         activation: ``"tanh"`` (default), ``"relu"``, ``"softplus"`` or ``"silu"``.
         dtype: the network's dtype (``"float32"`` or ``"float64"``); inputs and outputs keep theirs.
         meta: JSON-able facts the checkpoint keeps (system, barrier, chain), set by `for_hocbf`.
+        members: the ensemble size ``K >= 1`` (1: one network, the paper's).
     """
 
     def __init__(self, relative_degree: int, control_dim: int, in_dim: int | None = None, *,
                  features: Features | None = None, orders: Orders = "all", hidden: Sequence[int] = (200, 200),
-                 activation: str = "tanh", dtype: str = "float32", meta: dict[str, Any] | None = None) -> None:
+                 activation: str = "tanh", dtype: str = "float32", meta: dict[str, Any] | None = None,
+                 members: int = 1) -> None:
         super().__init__(relative_degree, control_dim, orders)
+        self.members = check_members(members)
         if in_dim is None:
             in_dim = getattr(features, "dim", None)
             if in_dim is None:
@@ -66,11 +75,15 @@ class MLPResidual(ResidualModel):
         self.meta: dict[str, Any] = dict(meta or {})
         self.n_delta = relative_degree if orders == "all" else 1
         widths = [self.in_dim, *hidden]
-        layers: list[nn.Module] = []
-        for a, b in zip(widths[:-1], widths[1:]):
-            layers += [nn.Linear(a, b), ACTIVATIONS[activation]()]
-        layers.append(nn.Linear(widths[-1], self.n_delta + control_dim))
-        self.net = nn.Sequential(*layers).to(DTYPES[dtype])
+        if self.members == 1:
+            layers: list[nn.Module] = []
+            for a, b in zip(widths[:-1], widths[1:]):
+                layers += [nn.Linear(a, b), ACTIVATIONS[activation]()]
+            layers.append(nn.Linear(widths[-1], self.n_delta + control_dim))
+            self.net: nn.Module = nn.Sequential(*layers).to(DTYPES[dtype])
+        else:
+            self.net = EnsembleNet(self.members, [*widths, self.n_delta + control_dim], ACTIVATIONS[activation],
+                                   DTYPES[dtype])
         f64 = torch.float64
         self.register_buffer("in_mean", torch.zeros(self.in_dim, dtype=f64))
         self.register_buffer("in_std", torch.ones(self.in_dim, dtype=f64))
@@ -78,17 +91,33 @@ class MLPResidual(ResidualModel):
         self.register_buffer("out_scale", torch.ones(self.n_delta, dtype=f64))
         self.register_buffer("sigma_scale", torch.ones(control_dim, dtype=f64))
         self.register_buffer("margin", torch.zeros((), dtype=f64))
-        self.use_margin = True
+        if self.members > 1:  # the ensemble's margin and trust (a one-network checkpoint has none of them)
+            self.register_buffer("chain_weights", torch.ones(self.n_delta, dtype=f64))
+            self.register_buffer("u_bound", torch.ones(control_dim, dtype=f64))
+            self.register_buffer("kappa", torch.zeros((), dtype=f64))
+            self.register_buffer("spread_floor", torch.zeros((), dtype=f64))
+            self.register_buffer("trust_level", torch.zeros((), dtype=f64))
+        self.use_margin, self.box_known = True, False
         self.margin_calibration: dict[str, Any] | None = None
         self.training_rows: int | None = None
 
     @classmethod
     def for_hocbf(cls, cbf: HOCBF, *, orders: Orders = "all", hidden: Sequence[int] = (200, 200),
                   features: Features | None = None, **kwargs: Any) -> MLPResidual:
-        """A network for ``cbf`` (its barrier on the nominal system), with `default_features` unless given."""
+        """A network for ``cbf`` (its barrier on the nominal system), with `default_features` unless given;
+        an ensemble also takes the chain's weights of the orders and the input box (its spread's ``w``, ``U``)."""
         features = features if features is not None else default_features(cbf.system, cbf.barrier)
-        return cls(cbf.relative_degree, cbf.system.control_dim, features=features, orders=orders, hidden=hidden,
-                   meta=hocbf_meta(cbf), **kwargs)
+        model = cls(cbf.relative_degree, cbf.system.control_dim, features=features, orders=orders, hidden=hidden,
+                    meta=hocbf_meta(cbf), **kwargs)
+        if model.members > 1:
+            with torch.no_grad():
+                model.chain_weights.copy_(chain_weights(cbf, model.corrected_orders))
+                box = cbf.system.bounds(torch.zeros(1, cbf.system.control_dim, dtype=torch.float64))
+                if box is not None:
+                    bound = torch.maximum(box[0].abs(), box[1].abs()).reshape(-1).to(torch.float64)
+                    model.u_bound.copy_(torch.where(torch.isfinite(bound), bound, torch.zeros_like(bound)))
+                    model.box_known = bool(torch.isfinite(bound).all())
+        return model
 
     @property
     def corrected_orders(self) -> list[int]:
@@ -124,18 +153,56 @@ class MLPResidual(ResidualModel):
         self.out_scale.copy_(scale)
         u_rms = u.to(torch.float64).pow(2).mean(0).sqrt()
         self.sigma_scale.copy_(scale[-1] / torch.where(u_rms > 1e-8, u_rms, torch.ones_like(u_rms)))
+        if self.members > 1 and not getattr(self, "box_known", False) and len(u):
+            self.u_bound.copy_(u.to(torch.float64).abs().max(0).values)  # no input box: the data's largest |u_i|
+
+    def _members(self, x: Tensor, t: Tensor, history: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Each network's ``Δ`` of the corrected orders ``(K, B, d)`` and ``Σ (K, B, m)`` (``K = 1`` for one)."""
+        z = (self.featurize(x, t, history).to(self.in_mean.dtype) - self.in_mean) / self.in_std
+        o = self.net(z.to(DTYPES[self.dtype_name])).to(x.dtype)
+        if o.dim() == 2:
+            o = o[None]
+        d = self.out_mean.to(x.dtype) + self.out_scale.to(x.dtype) * o[..., : self.n_delta]
+        return d, self.sigma_scale.to(x.dtype) * o[..., self.n_delta :]
+
+    def _padded(self, d: Tensor) -> Tensor:
+        """``Δ`` of the corrected orders ``(..., B, d)`` as all ``r`` orders ``(..., B, r)`` (zeros below for "top")."""
+        if self.orders == "all":
+            return d
+        return torch.cat([d.new_zeros(*d.shape[:-1], self.relative_degree - 1), d], -1)
+
+    def member_remainders(self, x: Tensor, t: Tensor, history: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Every member's remainder, for training: ``delta (K, B, r)``, ``sigma (K, B, m)``."""
+        d, sigma = self._members(x, t, history)
+        return self._padded(d), sigma
+
+    def uncertainty(self, x: Tensor, t: Tensor, history: Tensor | None = None) -> Tensor:
+        """The ensemble's spread ``s(x)`` (with its floor): ``(B,)``; zeros for one network."""
+        if self.members == 1:
+            return x.new_zeros(x.shape[0])
+        d, sigma = self._members(x, t, history)
+        return spread(d, sigma, self.chain_weights, self.u_bound) + self.spread_floor.to(x.dtype)
+
+    def trust(self, s: Tensor) -> Tensor:
+        """``λ(x)`` from the spread ``s: (B,)``: 1 inside the data, fading to 0 off it (`trust_weight`)."""
+        return trust_weight(s, self.trust_level)
 
     def forward(self, x: Tensor, t: Tensor, history: Tensor | None = None) -> Remainder:
         """The remainder at ``x: (B, n)``, ``t: (B,)``: ``delta (B, r)``, ``sigma (B, m)``, ``margin (B,)``/``None``."""
-        z = (self.featurize(x, t, history).to(self.in_mean.dtype) - self.in_mean) / self.in_std
-        o = self.net(z.to(DTYPES[self.dtype_name])).to(x.dtype)
-        d = self.out_mean.to(x.dtype) + self.out_scale.to(x.dtype) * o[:, : self.n_delta]
-        sigma = self.sigma_scale.to(x.dtype) * o[:, self.n_delta :]
-        if self.orders == "top":
-            d = torch.cat([torch.zeros(x.shape[0], self.relative_degree - 1, dtype=x.dtype, device=x.device), d], 1)
+        d, sigma = self._members(x, t, history)
         margin = None
+        if self.members == 1:
+            d, sigma = d[0], sigma[0]
+        else:  # the mean, faded off the data; the margin from the spread
+            s = spread(d, sigma, self.chain_weights, self.u_bound) + self.spread_floor.to(x.dtype)
+            lam = self.trust(s)
+            d, sigma = lam[:, None] * d.mean(0), lam[:, None] * sigma.mean(0)
+            if self.use_margin and float(self.kappa) > 0.0:
+                margin = self.kappa.to(x.dtype) * capped(s, self.trust_level)
+        d = self._padded(d)
         if self.use_margin and float(self.margin) != 0.0:
-            margin = self.margin.to(x.dtype).expand(x.shape[0])
+            flat = self.margin.to(x.dtype).expand(x.shape[0])
+            margin = flat if margin is None else margin + flat
         return Remainder(d, sigma, margin)
 
     def without_margin(self) -> WithoutMargin:
@@ -148,10 +215,12 @@ class MLPResidual(ResidualModel):
         return {"relative_degree": self.relative_degree, "control_dim": self.control_dim, "in_dim": self.in_dim,
                 "orders": self.orders, "hidden": self.hidden, "activation": self.activation,
                 "dtype": self.dtype_name, "features": spec, "use_margin": self.use_margin, "meta": self.meta,
-                "margin_calibration": self.margin_calibration, "training_rows": self.training_rows}
+                "margin_calibration": self.margin_calibration, "training_rows": self.training_rows,
+                "members": self.members}
 
     def extra_repr(self) -> str:
+        ensemble = f", members={self.members}, kappa={float(self.kappa):.3g}" if self.members > 1 else ""
         return (f"r={self.relative_degree}, m={self.control_dim}, orders={self.orders!r}, "
-                f"margin={float(self.margin):.3g}{'' if self.use_margin else ' (off)'}")
+                f"margin={float(self.margin):.3g}{'' if self.use_margin else ' (off)'}{ensemble}")
 
 

@@ -30,12 +30,14 @@ from hocbf.simulate import simulate
 from hocbf.system import System
 
 from .buffer import ReplayBuffer
+from .ensemble import FLOOR, TRUST_QUANTILE, check_members, spread
 from .exploration import ExplorationNoise
 from .margin import POLICIES, SCOPES, margin_calibration
 from .history import HistoryResidual
 from .mlp import ACTIVATIONS, DTYPES, MLPResidual
 from .noise import barrier_noise, declared_noise
 from .targets import AUTO, METHODS, Differentiator, differentiate
+from .trust import Finding, model_checks, model_findings
 
 MARGINS = ("conformal", "off")
 
@@ -53,7 +55,13 @@ class TrainConfig:
     ``diff_degree``. Margin: ``"conformal"`` (calibrated at ``margin_quantile`` on
     the ``margin_near`` fraction of held-out rows nearest the boundary, per trajectory or per row by
     ``margin_scope``) or ``"off"`` (the paper);
-    ``calib_fraction`` of the trajectories are held out for it and for the RMSE. ``history = k > 0``: the
+    ``calib_fraction`` of the trajectories are held out for the RMSE, and for the margin unless
+    ``calib_rollouts > 0`` (default 20): that many fresh rollouts under the final filter, after the last round,
+    calibrate it (20 scores reach the 95% quantile's coverage; runs from one filter are exchangeable, runs
+    of earlier rounds' filters are not). ``ensemble = K > 1``
+    (default 5) trains ``K`` networks whose spread makes the margin locally adaptive (``κ·s(x)``, ``κ``
+    calibrated, or fixed by ``margin_kappa > 0``) and turns the remainder off where the data is thin
+    (`hocbf.learning.ensemble`); ``ensemble = 1`` is one network with a constant margin. ``history = k > 0``: the
     residual also takes the last ``k`` measured states and inputs (`HistoryResidual`). Lightning:
     ``accelerator`` (``"cpu"``, ``"auto"``, …), ``devices``, ``strategy``, ``progress`` (bar);
     ``num_threads`` torch threads while training (``None``: leave as is).
@@ -80,6 +88,9 @@ class TrainConfig:
     margin_scope: str = "trajectory"
     margin_policy: str = "warn"
     calib_fraction: float = 0.25
+    calib_rollouts: int = 20
+    ensemble: int = 5
+    margin_kappa: float | None = None
     diff_method: str = "central"
     diff_step: int = 1
     diff_window: int | str | None = AUTO
@@ -100,11 +111,22 @@ class TrainConfig:
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value < 1:
                 raise ConfigError(f"TrainConfig.{name} must be an integer >= 1, got {value!r}")
+        rollouts = self.calib_rollouts
+        if isinstance(rollouts, bool) or not isinstance(rollouts, (int, float)) or int(rollouts) != rollouts or rollouts < 0:
+            raise ConfigError(f"[train] calib_rollouts (TrainConfig.calib_rollouts) must be an integer >= 0 (0: "
+                              f"calibrate on the held-out share of the training rounds), got {rollouts!r}")
+        self.calib_rollouts = int(rollouts)
         past = self.history
         if isinstance(past, bool) or not isinstance(past, (int, float)) or int(past) != past or past < 0:
             raise ConfigError(f"[train] history (TrainConfig.history) must be an integer >= 0 (the past measured "
                               f"states and inputs the residual takes), got {past!r}")
         self.history = int(past)
+        self.ensemble = check_members(self.ensemble)
+        kappa = self.margin_kappa
+        if kappa is not None and (isinstance(kappa, bool) or not isinstance(kappa, (int, float))
+                                  or not math.isfinite(kappa) or kappa <= 0):
+            raise ConfigError(f"[train] margin_kappa (TrainConfig.margin_kappa) must be a finite number > 0 (the "
+                              f"margin is κ times the ensemble's spread), or absent to calibrate it; got {kappa!r}")
         if self.rounds > self.trajectories:
             raise ConfigError(f"TrainConfig.rounds ({self.rounds}) cannot exceed trajectories ({self.trajectories})")
         for name in ("dt", "lr"):
@@ -166,6 +188,12 @@ class TrainResult:
     coverage: list[dict[str, Any] | None] = field(default_factory=list)
     windows: list[list[int]] = field(default_factory=list)
     noise_std: list[float] = field(default_factory=list)
+    trust: list[dict[str, float]] = field(default_factory=list)
+
+    def findings(self) -> list[Finding]:
+        """The failed trust checks of the held-out rows, per barrier (`hocbf.learning.trust`)."""
+        names = [str(m.meta.get("barrier", f"barrier {i}")) for i, m in enumerate(self.residuals)]
+        return [f for name, checks in zip(names, self.trust) for f in model_findings(checks, name)]
 
     @property
     def residual_rmse(self) -> float:
@@ -264,12 +292,25 @@ def heldout_rmse(cbf: HOCBF, model: MLPResidual, rows: dict[str, Tensor]) -> dic
 def new_residual(cbf: HOCBF, config: TrainConfig, seed: int) -> MLPResidual:
     """A fresh `MLPResidual` for ``cbf`` (a `HistoryResidual` with ``config.history > 0``), initialized from
     ``seed`` (the global RNG is left alone)."""
-    settings = dict(orders=config.orders, hidden=config.hidden, activation=config.activation, dtype=config.dtype)
+    settings = dict(orders=config.orders, hidden=config.hidden, activation=config.activation, dtype=config.dtype,
+                    members=config.ensemble)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         if config.history > 0:
             return HistoryResidual.for_hocbf(cbf, history=config.history, **settings)
         return MLPResidual.for_hocbf(cbf, **settings)
+
+
+@torch.no_grad()
+def set_trust_level(model: MLPResidual, rows: dict[str, Tensor]) -> None:
+    """An ensemble's spread floor and trust level from its training ``rows``: the floor is `FLOOR` × their
+    median spread, the level their `TRUST_QUANTILE` quantile (a model of one network has neither)."""
+    if model.members == 1 or len(rows["x"]) == 0:
+        return
+    d, sigma = model._members(rows["x"], rows["t"], rows.get("history"))
+    raw = spread(d, sigma, model.chain_weights, model.u_bound)
+    model.spread_floor.fill_(FLOOR * float(raw.median()) + 1e-12 * float(model.out_scale.abs().max()))
+    model.trust_level.fill_(float(torch.quantile(raw + model.spread_floor, TRUST_QUANTILE)))
 
 
 def split_counts(total: int, parts: int) -> list[int]:
@@ -292,11 +333,19 @@ def finish(cbfs: Sequence[HOCBF], models: list[MLPResidual], buffer: ReplayBuffe
                               "were too short to differentiate; raise steps or calib_fraction")
         rmse.append(heldout_rmse(cbf, model, rows))
         eps, model.margin_calibration = 0.0, None
-        if config.margin == "conformal":
+        if model.members > 1:
+            model.kappa.fill_(0.0)
+        if config.margin == "conformal" and model.members > 1 and config.margin_kappa is not None:
+            model.kappa.fill_(float(config.margin_kappa))  # κ given: no calibration, the spread still adapts
+            eps = float(config.margin_kappa * model.trust_level)
+        elif config.margin == "conformal":
             cal = margin_calibration(cbf, model.without_margin(), rows, config.margin_quantile, config.margin_near,
                                      config.margin_scope, config.margin_policy)
             eps, model.margin_calibration = cal.margin, cal.to_dict()
-        model.margin.fill_(eps)
+            if model.members > 1:
+                model.kappa.fill_(cal.kappa)  # the margin is κ·s(x); ``eps`` its typical size near the boundary
+        if model.members == 1:
+            model.margin.fill_(eps)
         model.use_margin = True
         margins.append(eps)
     return rmse, margins
@@ -333,8 +382,10 @@ def train_residuals(real: System | Plant, nominal_filter: SafetyFilter, sample_s
         n_calib = min(config.trajectories - 1, max(1, math.ceil(config.calib_fraction * config.trajectories)))
         calib = np.sort(np.random.default_rng(config.seed).permutation(config.trajectories)[:n_calib])
         fitted = [False] * len(cbfs)
-        for k, n in enumerate(counts):
-            residuals = None if k == 0 else [m.without_margin() for m in models]
+
+        def collect(n: int, residuals: list | None) -> np.ndarray:
+            """Roll ``n`` trajectories out under the nominal filter with ``residuals`` (no margin) and the
+            exploration noise, differentiate them and store them; their ids."""
             explore = ExplorationNoise(nominal_filter.controller, config.exploration_std, noise_gen)
             filt = SafetyFilter(nominal_filter.system, cbfs, explore, nominal_filter.solver, residuals,
                                 **_fast(nominal_filter))
@@ -355,17 +406,26 @@ def train_residuals(real: System | Plant, nominal_filter: SafetyFilter, sample_s
                 windows[i].append(targets.window)
                 sigmas[i] = targets.noise_std
                 buffer.add_trajectory(traj, targets, i, ids, history=config.history)
+            return ids
+
+        for k, n in enumerate(counts):
+            collect(n, None if k == 0 else [m.without_margin() for m in models])
             train_ids = np.setdiff1d(buffer.trajectory_ids(), calib)
             for i, (cbf, model) in enumerate(zip(cbfs, models)):
                 rows = buffer.rows(i, train_ids)
                 if len(rows["x"]) == 0:
                     continue  # every rollout so far is held out or too short; the next round has data
                 fit_residual(model, cbf, rows, config, standardize=not fitted[i], seed=config.seed + k)
+                set_trust_level(model, rows)
                 fitted[i] = True
         if not all(fitted):
             bad = [cbf.barrier.name for cbf, ok in zip(cbfs, fitted) if not ok]
             raise ConfigError(f"no training rows for {bad}: every rollout was too short to differentiate "
                               f"(fewer than {2 * diff.reach(max(c.relative_degree for c in cbfs)) + 1} samples)")
+        if config.calib_rollouts > 0 and config.margin == "conformal":
+            # the margin's held-out runs: fresh rollouts under the final filter, exchangeable with each other
+            calib = collect(config.calib_rollouts, [m.without_margin() for m in models])
         rmse, margins = finish(cbfs, models, buffer, calib, config)
+        trust = [model_checks(cbf, m, buffer.rows(i, calib)) for i, (cbf, m) in enumerate(zip(cbfs, models))]
     return TrainResult(models, buffer, time.perf_counter() - start, rmse, margins, config, calib,
-                       [m.margin_calibration for m in models], windows, sigmas)
+                       [m.margin_calibration for m in models], windows, sigmas, trust)

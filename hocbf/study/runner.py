@@ -213,7 +213,26 @@ def run_cell(config: StudyConfig, cell: Cell, progress: bool = False) -> CellOut
                               PlantLostWarning, stacklevel=2)
             bar.update()
         bar.close()
+        judge_trust(config, cell, rows, trained, methods)
     return CellOutcome(cell, rows, arrays)
+
+
+def judge_trust(config: StudyConfig, cell: Cell, rows: list[dict[str, Any]], trained: dict[Training, Trained],
+                methods: list[Any]) -> None:
+    """The ``trust`` column of each learned row (``"ok"`` or the failed checks), and a `LearningWarning`
+    naming the case for each learned method that failed one (`hocbf.learning.trust`)."""
+    from ..learning.trust import rollout_findings, summary, warn
+
+    nominal = next((r for r in rows if r["method"] == "nominal"), None)
+    for method, row in zip(methods, rows):
+        row["trust"] = ""
+        if method.training is None or method.training not in trained:
+            continue
+        found = list(trained[method.training].findings)
+        if nominal is not None:
+            found += rollout_findings(row, nominal)
+        row["trust"] = summary(found)
+        warn(f"{config.name}: cell {cell.name!r}, method {method.name!r}", found)
 
 
 class Study:

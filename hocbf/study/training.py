@@ -37,6 +37,7 @@ class Trained:
     coverage_achieved: float = float("nan")
     exceeded: float = float("nan")
     diff_window: float = float("nan")
+    findings: list[Any] = dataclasses.field(default_factory=list)
 
 
 def train_config(scene: Scene, training: Training) -> Any:
@@ -156,7 +157,8 @@ def train(scene: Scene, training: Training) -> Trained:
                    max((float(c["nominal"]) for c in calibrations), default=nan),
                    min((float(c["achieved"]) for c in calibrations), default=nan),
                    max((float(c.get("exceeded", nan)) for c in calibrations), default=nan),
-                   float(max(last)) if last else nan)
+                   float(max(last)) if last else nan,
+                   result.findings() if hasattr(result, "findings") else [])
 
 
 def _mean(values: Any) -> float:
