@@ -257,7 +257,9 @@ def _gi_only_solve(k, A, b, lb, ub, policy="least-violation", rho=1e6):
     for old, new in _GI_ONLY.items():
         assert source.count(old) == 1, old
         source = source.replace(old, new)
-    lib = cbuild.build(source)
+    with pytest.MonkeyPatch.context() as mp:  # the shortcuts taken out are unused functions: no -Werror here
+        mp.delenv("HOCBF_CFLAGS_STRICT", raising=False)
+        lib = cbuild.build(source)
     fn = lib.hocbf_dense_qp_batch
     fn.restype, fn.argtypes = dense_qp.build_batch().hocbf_dense_qp_batch.restype, dense_qp.build_batch().hocbf_dense_qp_batch.argtypes
     k, A, b, lb, ub = (np.ascontiguousarray(a[None], dtype=np.float64) for a in (k, A, b, lb, ub))

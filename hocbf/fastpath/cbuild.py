@@ -5,7 +5,11 @@ the platform (OS, machine, Python ABI), so a changed parameter (which changes th
 source), another compiler or another machine sharing the folder can never load a stale library.
 A cached library that does not load (truncated, foreign) is rebuilt; an unwritable cache folder
 falls back, with a `CacheWarning`, to a private temporary one.
-Set ``HOCBF_CACHE_DIR`` to move the cache, ``HOCBF_CC`` (or ``CC``) to pick the compiler.
+Set ``HOCBF_CACHE_DIR`` to move the cache, ``HOCBF_CC`` (or ``CC``) to pick the compiler, and
+``HOCBF_CFLAGS_STRICT=1`` to build with `STRICT_FLAGS` (``-Wall -Wextra -Werror``, as CI does).
+
+The hand-written C (the prelude, the closed forms, the dense QP) lives in ``hocbf/fastpath/c/*.c``,
+read by `c_source`; only what depends on a kernel (its sizes, its straight-line code) is generated.
 """
 from __future__ import annotations
 
@@ -25,6 +29,10 @@ from pathlib import Path
 #: exact IEEE arithmetic (no fused multiply-add, no fast-math), so results match torch to rounding;
 #: -O3 vectorizes and clones (the dense QP per constant m, q) but never reassociates a sum without fast-math
 FLAGS = ("-O3", "-shared", "-fPIC", "-ffp-contract=off", "-fno-math-errno", "-std=gnu11")
+#: added where ``HOCBF_CFLAGS_STRICT=1`` (CI): every kernel, hand-written or generated, compiles without a warning
+STRICT_FLAGS = ("-Wall", "-Wextra", "-Werror")
+#: the folder of the hand-written C sources (package data)
+C_DIR = Path(__file__).with_name("c")
 
 
 class BuildError(RuntimeError):
@@ -90,9 +98,19 @@ def openmp() -> bool:
     return cc is not None and _openmp(cc)
 
 
+def c_source(name: str) -> str:
+    """The text of the hand-written C file ``hocbf/fastpath/c/<name>``."""
+    return (C_DIR / name).read_text(encoding="utf-8")
+
+
+def strict() -> bool:
+    """Whether ``HOCBF_CFLAGS_STRICT`` asks for warnings as errors (`STRICT_FLAGS`)."""
+    return os.environ.get("HOCBF_CFLAGS_STRICT", "").strip() not in ("", "0")
+
+
 def flags(cc: str) -> tuple[str, ...]:
-    """`FLAGS`, and ``-fopenmp`` where ``cc`` has it."""
-    return FLAGS + (("-fopenmp",) if _openmp(cc) else ())
+    """`FLAGS`, ``-fopenmp`` where ``cc`` has it, and `STRICT_FLAGS` where `strict`."""
+    return FLAGS + (("-fopenmp",) if _openmp(cc) else ()) + (STRICT_FLAGS if strict() else ())
 
 
 def cache_key(source: str, cc: str) -> str:

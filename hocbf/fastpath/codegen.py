@@ -158,7 +158,7 @@ def c_source(spec: StepSpec, step: Traced, rk4: Traced | None = None) -> str:
         f"int64_t hocbf_step(int64_t B, {params}, double* restrict out) {{",
         f"    static const double LB[{m}] = {{{', '.join(map(_c_float, lb))}}};",
         f"    static const double UB[{m}] = {{{', '.join(map(_c_float, ub))}}};",
-        "    (void)LB; (void)UB;",
+        "    (void)LB; (void)UB; " + " ".join(f"(void){name};" for name in spec.arguments),  # -Wextra: none unused
         "    int64_t bad = INT64_MAX, infeasible = 0;",
         *loop,
         "    return bad != INT64_MAX ? bad : -1 - infeasible;",

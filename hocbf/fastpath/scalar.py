@@ -11,6 +11,8 @@ from collections.abc import Callable, Sequence
 from contextlib import contextmanager
 from typing import Iterator, Union
 
+from .cbuild import c_source
+
 Scalar = Union["Var", float, bool, int]
 
 
@@ -318,18 +320,8 @@ def emit_body(program: Program, outputs: Sequence[Scalar], lang: str, load: Call
     return lines, [_fmt(o, names, lang) for o in outputs]
 
 
-C_PRELUDE = r"""
-#include <math.h>
-#include <stdint.h>
-static inline double hocbf_rem(double a, double b) {
-    double m = fmod(a, b);
-    if (m != 0 && ((b < 0) != (m < 0))) m += b;
-    return m;
-}
-static inline double hocbf_max(double a, double b) { return (a != a || a > b) ? a : b; }
-static inline double hocbf_min(double a, double b) { return (a != a || a < b) ? a : b; }
-static inline double hocbf_sign(double a) { return a != a ? a : (double)((a > 0) - (a < 0)); }
-"""
+#: the helpers the emitted C calls (``hocbf/fastpath/c/prelude.c``), first in every kernel
+C_PRELUDE = c_source("prelude.c")
 
 #: the names the emitted Python code uses
 PY_NAMESPACE: dict[str, object] = {
