@@ -1,7 +1,8 @@
 """Target 1: one state, full filter step (controller + Lie derivatives + QP), unicycle + circle ECBF.
 
 Target: <= 25 us per step with the fast path, exact to 1e-9, set-up under 2 s; the baseline is
-the autodiff filter; side by side, a numpy + qpsolvers user and cbfpy (when installed).
+the autodiff filter; exactness is measured on 200 states of `exactness_states`, 3/4 of them with the QP active
+inside the box (each JSON row counts them: ``states_active_inside`` …); side by side, a numpy + qpsolvers user and cbfpy (when installed).
 """
 from __future__ import annotations
 
@@ -13,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from problems import (cbfpy_filter, cbfpy_reason, default_filter, numpy_qpsolvers_step, peer_errors, states,
-                      unicycle_filter)
+from problems import (cbfpy_filter, cbfpy_reason, default_filter, exactness_counts, exactness_states,
+                      numpy_qpsolvers_step, peer_errors, states, unicycle_filter)
 
 from hocbf.fastpath import cbuild, compile_filter, compiler
 
@@ -38,28 +39,29 @@ def test_single_fast(benchmark, backend):
     if backend == "c" and compiler() is None:
         pytest.skip("no C compiler")
     fast = compile_filter(unicycle_filter(), backend=backend)
-    xs, ts = states(200, 1)
+    xs, ts = exactness_states(200, 1)
     err = float((torch.cat([fast(xs[i:i + 1], ts[i:i + 1]) for i in range(200)])[:, 0].numpy() - _exact(xs)).__abs__().max())
     x, t = states(1)
     benchmark.group = GROUP
-    benchmark.extra_info = {"states": 1, "target": TARGET, "max_error_vs_autodiff": err, "backend": backend}
+    benchmark.extra_info = {"states": 1, "target": TARGET, "max_error_vs_autodiff": err, "backend": backend,
+                            **exactness_counts(xs)}
     benchmark(fast, x, t)
 
 
 def test_single_default(benchmark):
     """The default filter (``solver="auto"``, ``fast="auto"``): what a new user gets."""
     filt = default_filter()
-    xs, ts = states(200, 1)
+    xs, ts = exactness_states(200, 1)
     err = float((torch.cat([filt(xs[i:i + 1], ts[i:i + 1]) for i in range(200)])[:, 0].numpy() - _exact(xs)).__abs__().max())
     x, t = states(1)
     benchmark.group = GROUP
     benchmark.extra_info = {"states": 1, "target": {"max_us_per_state": 12}, "max_error_vs_autodiff": err,
-                            "describe": filt.describe()}
+                            "describe": filt.describe(), **exactness_counts(xs)}
     benchmark(filt, x, t)
 
 
 def test_single_numpy_qpsolvers(benchmark):
-    xs, _ = states(200, 1)
+    xs, _ = exactness_states(200, 1)
     got = np.array([numpy_qpsolvers_step(x)[0] for x in xs.numpy()])
     x = states(1)[0][0].numpy()
     benchmark.group = GROUP
@@ -73,7 +75,7 @@ def test_single_cbfpy(benchmark):
     if reason:
         pytest.skip(reason)
     step, batched = cbfpy_filter()
-    xs, _ = states(200, 1)
+    xs, _ = exactness_states(200, 1)
     got = np.asarray(batched(xs.numpy()))[:, 0]
     z = states(1)[0][0].numpy()
     step(z).block_until_ready()

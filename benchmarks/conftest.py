@@ -5,7 +5,8 @@ group's reference), and a ``target`` (``max_us_per_state``, ``min_rate``, ``max_
 the benchmark's own ``overhead_vs_bare``, a paired measurement against the group's baseline). The JSON gets, per
 benchmark, ``us_per_state``, ``rate`` (state-steps/s), ``speedup`` (baseline median / its median)
 and ``target_met``; the terminal shows the same table. ``machine_info`` gets the load average at the start and the
-end of the run, torch's version and threads, and the C compiler (docs/make_performance.py prints them).
+end of the run, torch's version and threads, and the C compiler; the JSON gets the ``provenance`` of the code
+(`hocbf.study.provenance`: commit, code hash, library versions). docs/make_performance.py prints them.
 """
 from __future__ import annotations
 
@@ -77,7 +78,10 @@ def _summaries(benchmarks) -> list[dict]:
 
 
 def pytest_benchmark_update_json(config, benchmarks, output_json):
-    """Add the per-state figures, speed-ups and targets to the saved JSON."""
+    """Add the per-state figures, speed-ups and targets, and the ``provenance`` of the run, to the saved JSON."""
+    from hocbf.study.provenance import provenance
+
+    output_json["provenance"] = provenance()  # the code and the library versions (docs/make_performance.py)
     rows = {(r["group"], r["name"]): r for r in _summaries(output_json["benchmarks"])}
     for bench in output_json["benchmarks"]:
         if not os.environ.get("HOCBF_BENCH_KEEP_DATA"):  # every round's timing: megabytes, off by default

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import math
 import os
+import sys
+from pathlib import Path
 
 import numpy as np
 import qpsolvers
@@ -87,6 +89,45 @@ def states(B: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     x[:, :2] = -3 + 6 * torch.rand(B, 2, generator=g, dtype=torch.float64)
     x[:, 2] = math.pi * (2 * torch.rand(B, generator=g, dtype=torch.float64) - 1)
     return x, torch.zeros(B, dtype=torch.float64)
+
+
+def exactness_states(B: int = 200, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    """``B`` states where experiment 1's QP is mostly *active inside the box* (the row binds and ``|ω| < 0.99``:
+    the only states where an error in the QP's multiplier shows), the rest from `states`: ``(B, 3)``, ``(B,)``.
+
+    Drawn from a ring around the circle (radius 1.5) heading toward it; ``3B/4`` of them active inside the box
+    (`exactness_mix` counts them)."""
+    g = torch.Generator().manual_seed(seed)
+    n = 40 * B
+    radius = 1.5 + 1.2 * torch.rand(n, generator=g, dtype=torch.float64)
+    angle = 2 * math.pi * torch.rand(n, generator=g, dtype=torch.float64)
+    heading = angle + math.pi + 1.2 * (2 * torch.rand(n, generator=g, dtype=torch.float64) - 1)
+    pool = torch.stack([radius * torch.cos(angle), radius * torch.sin(angle),
+                        (heading + math.pi) % (2 * math.pi) - math.pi], 1)
+    active = exactness_mix(pool)["active_inside"]
+    want = (3 * B) // 4
+    chosen = pool[active][:want]
+    if len(chosen) < want:
+        raise RuntimeError(f"only {len(chosen)} of {n} ring states are active inside the box; widen the ring")
+    rest, _ = states(B - want, seed)
+    return torch.cat([chosen, rest]), torch.zeros(B, dtype=torch.float64)
+
+
+def exactness_mix(x: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Per state of ``x: (B, 3)`` under experiment 1's autodiff filter: ``active_inside`` (the row binds and
+    ``|ω| < 0.99``), ``at_bound`` (``|ω| >= 0.99``), ``inactive`` (``u`` is the nominal one), ``infeasible``."""
+    res = unicycle_filter().filter(x, torch.zeros(len(x), dtype=torch.float64))
+    u, k = res.u[:, 0], res.u_nominal[:, 0]
+    feasible = res.status == 0
+    moved = (u - k).abs() > 1e-9
+    inside = u.abs() < 0.99
+    return {"active_inside": feasible & moved & inside, "at_bound": feasible & moved & ~inside,
+            "inactive": feasible & ~moved, "infeasible": ~feasible}
+
+
+def exactness_counts(x: torch.Tensor) -> dict[str, int]:
+    """How many of ``x`` fall in each class of `exactness_mix` (what a benchmark's JSON records)."""
+    return {f"states_{name}": int(mask.sum()) for name, mask in exactness_mix(x).items()}
 
 
 # the numpy + qpsolvers user -------------------------------------------------------------------
@@ -356,20 +397,14 @@ def cruise_states(B: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def quadprog_u(res, lb: np.ndarray, ub: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """quadprog's ``u: (B, m)`` on a `FilterResult`'s own rows and box, and which states it solved (feasible)."""
-    import quadprog
+    """quadprog's ``u: (B, m)`` on a `FilterResult`'s own rows and box, and which states it solved (feasible):
+    the tests' one reference, ``tests/reference_qp.py``."""
+    tests = str(Path(__file__).resolve().parents[1] / "tests")
+    if tests not in sys.path:
+        sys.path.append(tests)
+    from reference_qp import solve_batch
 
-    k, A, b = res.u_nominal.numpy(), res.a.numpy(), res.b.numpy()
-    B, q, m = A.shape
-    u, ok = np.zeros((B, m)), np.zeros(B, dtype=bool)
-    for i in range(B):
-        C = np.vstack([A[i], np.eye(m), -np.eye(m)]).T
-        try:
-            u[i] = quadprog.solve_qp(np.eye(m), k[i], C, np.concatenate([b[i], lb, -ub]), 0)[0]
-            ok[i] = True
-        except ValueError:
-            pass
-    return u, ok
+    return solve_batch(res.u_nominal.numpy(), res.a.numpy(), res.b.numpy(), lb, ub)
 
 
 def relative_error_vs_quadprog(filt: SafetyFilter, x: torch.Tensor, t: torch.Tensor) -> float:

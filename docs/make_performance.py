@@ -3,10 +3,12 @@
 
 ``--run`` first runs ``python -m pytest benchmarks --benchmark-only --benchmark-json=JSON`` (``--no-study``
 leaves out the study benchmark, minutes); then every ``<!-- generated: bench:PART -->`` block of the page is
-rewritten from the JSON (`KINDS`): ``bench:machine`` (CPU, cores, load average, torch, commit),
+rewritten from the JSON (`KINDS`): ``bench:machine`` (CPU, cores, load average, torch, commit, and the JSON's ``provenance``: code hash and
+library versions),
 ``bench:targets`` (every benchmark with a target, met or not) and ``bench:groups`` (a table per group: each
 benchmark's median, time per state, rate, speed-up over the group's baseline, target, met and its other
-``extra_info``). A group not in `GROUPS` gets the same table under its own name.
+``extra_info``). A group not in `GROUPS` gets the same table under its own name. The output says when the JSON
+comes from other code or other library versions than this checkout's; ``--check`` fails on another version.
 """
 from __future__ import annotations
 
@@ -22,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from make_results import ROOT, Options, keys_of, regenerate  # noqa: E402
+from make_results import NOTES, ROOT, Options, keys_of, provenance_notes, regenerate  # noqa: E402
 
 JSON = ROOT / "benchmarks" / "results.json"
 PAGE = "performance.md"
@@ -194,6 +196,12 @@ def machine_block(data: dict[str, Any]) -> str:
             ("C compiler", m.get("cc", "not recorded")),
             ("commit", f"`{commit}` on {c.get('branch', '?')}, {c.get('time', '?')}"),
             ("pytest-benchmark", data.get("version", "?"))]
+    prov = data.get("provenance")
+    if isinstance(prov, dict):  # JSONs from before the record have none (the page then shows no such rows)
+        versions = prov.get("versions") or {}
+        rows += [("code", f"hocbf {prov.get('git_describe') or prov.get('hocbf') or '?'}, code hash "
+                          f"`{str(prov.get('code_hash'))[:12]}`"),
+                 ("libraries", ", ".join(f"{k} {v or 'absent'}" for k, v in versions.items()))]
     return "\n".join(["| the run | |", "| --- | --- |"] + [f"| {k} | {cell(v)} |" for k, v in rows]) + "\n"
 
 
@@ -221,6 +229,7 @@ def performance_blocks(keys: list[str], data: dict[str, Any]) -> dict[str, str]:
     for key in keys:
         if key_problem(key):
             raise SystemExit(f"{PAGE}: <!-- generated: {key} -->: {key_problem(key)}")
+    NOTES.extend(provenance_notes({"the benchmarks' JSON": data.get("provenance")}))
     return {key: KINDS[key.partition(":")[2]](data) for key in keys}
 
 

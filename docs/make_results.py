@@ -11,6 +11,11 @@ file or of ``--quick`` (its fingerprint). The kinds (`KINDS`):
   one in brackets where it differs; ``unsafe``: unsafe starts, the goal rate in brackets; any other column);
 - ``cost:NAMES``: wall time, CPU time, peak memory and load average of each run (the manifest's ``cost``).
 
+Each run's manifest records its ``provenance`` (the git commit, uncommitted changes, a hash of the code, the
+versions of torch, mujoco, gymnasium and SB3: `hocbf.study.provenance`). Under each page the output says which of
+its runs come from other code or other versions than this checkout's, and ``--check`` fails where a version
+differs (MuJoCo's physics, torch's kernels: the numbers would not reproduce here), as for a page out of date.
+
 The figures a page shows as ``img/NAME-FIGURE.png`` (FIGURE a file that ``hocbf plot runs/NAME`` writes) are
 copied from the runs. ``docs/make_performance.py`` does the same for ``performance.md`` from the benchmarks.
 """
@@ -260,6 +265,15 @@ def load_run(name: str, runs: Path, run: str = "no") -> Run:
     return Run(table, manifest)
 
 
+def provenance_notes(records: dict[str, dict | None]) -> list[tuple[str, str]]:
+    """``(source, difference)`` for each record (a run's or a JSON's ``provenance``, by its source's name) that
+    comes from other code or other library versions than this checkout (`hocbf.study.provenance.differences`)."""
+    from hocbf.study.provenance import differences, provenance
+
+    here = provenance()
+    return [(name, d) for name, record in records.items() for d in differences(record, here)]
+
+
 def placeholder(names: list[str], runs: Path) -> str:
     """The body of a block whose runs are missing (``--keep`` on an empty block)."""
     commands = ", ".join(f"`hocbf run studies/{n}.toml --out {runs.name}/{n}`" for n in names)
@@ -299,6 +313,7 @@ def results_blocks(keys: list[str], options: Options, text: str = "") -> dict[st
         raise ConfigError("cannot regenerate:\n  " + "\n  ".join(failed.values()))
     for reason in failed.values():
         print(f"  kept as it is (--keep): {reason}", file=sys.stderr)
+    NOTES.extend(provenance_notes({f"runs/{n}": run.manifest.get("provenance") for n, run in runs.items()}))
     bodies = {m.group("key"): m.group("body") for m in BLOCK.finditer(text)}
     blocks = {}
     for key in keys:
@@ -318,6 +333,10 @@ def results_blocks(keys: list[str], options: Options, text: str = "") -> dict[st
 
 # --- pages ----------------------------------------------------------------------------------------------------
 
+#: what the generators found of their sources' provenance (`provenance_notes`), printed by `regenerate` under
+#: the page; ``--check`` fails on another library version
+NOTES: list[tuple[str, str]] = []
+
 #: page → generator(keys, options, page text) → {key: text}
 GENERATORS: dict[str, Callable[[list[str], Options, str], dict[str, str]]] = dict.fromkeys(PAGES, results_blocks)
 
@@ -332,8 +351,10 @@ def keys_of(text: str) -> list[str]:
 
 
 def regenerate(pages: list[str], generators: dict[str, Callable], options: Options, check: bool) -> list[str]:
-    """Rewrite (or with ``check`` only compare) each page's generated blocks; the pages that were out of date."""
-    stale = []
+    """Rewrite (or with ``check`` only compare) each page's generated blocks; the pages that were out of date, or
+    with ``check`` whose numbers come from other library versions (each said)."""
+    stale, versions = [], []
+    NOTES.clear()
     for page in pages:
         if page not in generators:
             raise SystemExit(f"{page}: no generator here (pages: {', '.join(sorted(generators))})")
@@ -347,6 +368,16 @@ def regenerate(pages: list[str], generators: dict[str, Callable], options: Optio
                 path.write_text(new)
         state = "out of date" if new != text else "up to date"
         print(f"{page}: {len(keys)} block(s) {state}{'' if check or new == text else ', rewritten'}")
+        for source, difference in dict.fromkeys(NOTES):
+            said = difference if difference.startswith("no ") else f"computed by {difference}"
+            print(f"  {page}: the numbers of {source}: {said}")
+            if difference.startswith("another "):
+                versions.append(f"{page} ({source}: {difference})")
+        NOTES.clear()
+    if check and versions:
+        print("from other library versions than this checkout's: " + "; ".join(versions) + ": rerun them here, or "
+              "install the versions they record")
+        stale += [page for page in dict.fromkeys(v.split(" (")[0] for v in versions) if page not in stale]
     return stale
 
 

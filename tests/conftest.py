@@ -49,8 +49,14 @@ def interrupt_at_cell(monkeypatch, n: int = 2) -> tuple[list[str], object]:
     return calls, real_run_cell
 
 
+def pytest_configure(config):
+    config.addinivalue_line("markers", "engine_free: reads a study file only, so it runs on the mujoco-* studies "
+                                       "where the mujoco extra is missing")
+
+
 def pytest_collection_modifyitems(config, items):
-    """Studies whose plant needs MuJoCo (studies/mujoco-*.toml) are skipped where the mujoco extra is missing."""
+    """Where the mujoco extra is missing, a test with a studies/mujoco-*.toml parameter is skipped, unless it is
+    marked ``engine_free`` (it reads the file only: the schema, the loader)."""
     import importlib.util
 
     if importlib.util.find_spec("mujoco") is not None:
@@ -58,5 +64,7 @@ def pytest_collection_modifyitems(config, items):
     skip = pytest.mark.skip(reason='the study needs MuJoCo: pip install "hocbf[mujoco]"')
     for item in items:
         callspec = getattr(item, "callspec", None)
-        if callspec is not None and any("mujoco-" in str(getattr(v, "stem", "")) for v in callspec.params.values()):
+        if item.get_closest_marker("engine_free") is not None or callspec is None:
+            continue
+        if any("mujoco-" in str(getattr(v, "stem", "")) for v in callspec.params.values()):
             item.add_marker(skip)

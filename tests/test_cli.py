@@ -87,7 +87,6 @@ def test_fit_requires_a_study(capsys):
 
 
 def test_fit_a_log_with_a_study(tmp_path, capsys):
-    pytest.importorskip("hocbf.learning.fit", reason="hocbf.learning.fit_log is not installed yet")
     import pandas as pd
     import torch
 
@@ -115,7 +114,6 @@ def test_fit_a_log_with_a_study(tmp_path, capsys):
 
 
 def test_fit_names_a_bad_cell(tmp_path, capsys):
-    pytest.importorskip("hocbf.learning.fit", reason="hocbf.learning.fit_log is not installed yet")
     assert main(["fit", str(tmp_path / "log.csv"), "--study", str(STUDIES / "experiment1.toml"),
                  "--cell", "nope"]) == 2
     assert "no sweep cell 'nope'" in capsys.readouterr().err

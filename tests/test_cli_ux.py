@@ -106,7 +106,6 @@ def test_pd_on_a_system_without_mass_says_what_to_do():
 
 
 def test_fit_prints_python_that_uses_its_checkpoint(tmp_path, capsys):
-    pytest.importorskip("hocbf.learning.fit")
     from hocbf.simulate import simulate
     from hocbf.study.scene import build_scene
 

@@ -79,9 +79,15 @@ def test_several_rows_default_to_active_set_with_generated_rows():
     assert default.solver.name == "active-set" and "2 constraint rows" in default.solver_reason
     x, t = batch(4, 30, seed=3)
     want = SafetyFilter(sys, cbfs, ctrl, solver="daqp", fast=False).filter(x, t)
-    got = default.filter(x, t)
+    autodiff = SafetyFilter(sys, cbfs, ctrl, fast=False).filter(x, t)
+    first = default.filter(x, t)  # whichever engine the first call runs
+    same(first, autodiff)
+    step = default.compiled()  # the generated step that describe() names: compared itself, not its fallback
+    assert step is not None and step.active and step._compiled.c is not None
+    got = step.run(x, t)
+    assert got is not None
     torch.testing.assert_close(got.u, want.u, atol=1e-6, rtol=1e-6)  # daqp is exact to its tolerance only
-    same(got, SafetyFilter(sys, cbfs, ctrl, fast=False).filter(x, t))
+    same(got, autodiff)
     text = default.describe()
     assert "rows: generated" in text and "backend 'active-set'" in text and "solver='auto'" in text
 

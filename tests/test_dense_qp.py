@@ -6,6 +6,8 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from reference_qp import least_violations
+from reference_qp import solve as quadprog_solve
 
 from hocbf.fastpath import cbuild, dense_qp
 from hocbf.qp import OPTIMAL, RELAXED, QPProblem
@@ -14,19 +16,8 @@ from hocbf_plugins.closed_form import ClosedFormQP
 from hocbf_plugins.daqp_backend import DaqpQP
 from hocbf_plugins.piqp_backend import PiqpQP
 
-quadprog = pytest.importorskip("quadprog")
 pytestmark = pytest.mark.skipif(cbuild.compiler() is None, reason="no C compiler")
 num = st.floats(-3.0, 3.0, allow_nan=False, allow_infinity=False).filter(lambda v: v == 0 or abs(v) >= 1e-2)
-
-
-def quadprog_solve(k, A, b, lb, ub) -> np.ndarray | None:
-    """``argmin ½‖u − k‖² s.t. A u >= b, lb <= u <= ub`` with quadprog, or None when it finds it infeasible."""
-    m = len(k)
-    C = np.vstack([A, np.eye(m), -np.eye(m)]).T
-    try:
-        return quadprog.solve_qp(np.eye(m), k, C, np.concatenate([b, lb, -ub]), 0)[0]
-    except ValueError:
-        return None
 
 
 @st.composite
@@ -83,26 +74,13 @@ def test_dense_qp_and_active_set_equal_quadprog(prob):
             np.testing.assert_allclose(viol, np.maximum(b - A @ u, 0.0), atol=1e-12)
 
 
-def _least_violation_reference(k, A, b, lb, ub, eps=1e-6) -> np.ndarray:
-    """The row-normalized violations of quadprog's ``min ½‖s‖² + ½ε‖u − k‖²`` (ε = 1e-6: quadprog needs P > 0)."""
-    m, q = len(k), len(b)
-    norm = np.linalg.norm(A, axis=1)
-    norm[norm == 0] = 1.0
-    An, bn = A / norm[:, None], b / norm
-    P = np.diag(np.r_[np.full(m, eps), np.ones(q)])
-    rows = [np.hstack([An, np.eye(q)]), np.eye(q, m + q, m), np.eye(m, m + q), -np.eye(m, m + q)]
-    x = quadprog.solve_qp(P, np.r_[eps * k, np.zeros(q)], np.vstack(rows).T,
-                          np.concatenate([bn, np.zeros(q), lb, -ub]), 0)[0]
-    return np.maximum(bn - An @ x[:m], 0.0)
-
-
 @settings(max_examples=150, deadline=None)
 @given(problems(infeasible=True))
 def test_infeasible_problems_are_relaxed_to_the_least_violation(prob):
     k, A, b, lb, ub = prob
     norm = np.linalg.norm(A, axis=1)
     norm[norm == 0] = 1.0
-    best = np.linalg.norm(_least_violation_reference(*prob))
+    best = np.linalg.norm(least_violations(*prob))
     for u, status, viol in _c_and_torch(prob):
         assert status == RELAXED
         assert (u >= lb - 1e-12).all() and (u <= ub + 1e-12).all()

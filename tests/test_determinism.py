@@ -12,8 +12,6 @@ import torch
 from hocbf.study import Study, reproducible
 from hocbf.study import results as results_io
 
-pytest.importorskip("hocbf.learning.trainer", reason="hocbf.learning (train_residuals) is not installed yet")
-
 STUDIES = Path(__file__).resolve().parents[1] / "studies"
 
 

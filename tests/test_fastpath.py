@@ -104,7 +104,7 @@ def test_several_barriers_and_box(unicycle, backend, solver, tol):
 
 
 def test_several_barriers_against_active_set(unicycle):
-    active_set = pytest.importorskip("hocbf_plugins.active_set")
+    from hocbf_plugins import active_set
     filt = experiment2(unicycle, active_set.ActiveSetQP())
     check(filt, B=200, backend=BACKENDS[0], tol=1e-10)
 

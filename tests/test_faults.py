@@ -19,8 +19,6 @@ from hocbf import HOCBF
 from hocbf.study import Study, load_study, reproducible
 from hocbf.study import results as results_io
 
-pytest.importorskip("hocbf.learning.trainer", reason="hocbf.learning (train_residuals) is not installed yet")
-
 #: 3 cells of about a second each; one of the methods trains a residual, so training is resumed too
 STUDY = """
 [study]

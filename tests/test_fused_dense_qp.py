@@ -22,7 +22,6 @@ from hocbf.qp import OPTIMAL, RELAXED
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from problems import MULTI, PD3, DoubleIntegrator3D, Face, box3d_filter, box_states, quadprog_u  # noqa: E402
 
-quadprog = pytest.importorskip("quadprog")
 pytestmark = pytest.mark.skipif(compiler() is None, reason="no C compiler: the dense QP is fused in C only")
 ROWS = {"box3d": 6, "box3d-obstacle": 7, "joints": 6}
 #: how far to push the sample states outside the safe set so that some QPs are infeasible

@@ -10,9 +10,7 @@ from hypothesis import strategies as st
 
 import hocbf
 from hocbf import HOCBF, CheckpointError
-
-pytest.importorskip("hocbf.learning.checkpoint", reason="hocbf.learning.checkpoint is not installed yet")
-from hocbf.learning import MLPResidual, load_residuals, save_residuals  # noqa: E402
+from hocbf.learning import MLPResidual, load_residuals, save_residuals
 
 FUZZ = settings(deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 CBF = HOCBF.exponential(hocbf.make_barrier("circle", radius=1.5), hocbf.make_system("unicycle"), K=[1, 6])

@@ -12,10 +12,9 @@ from hypothesis import strategies as st
 
 import hocbf
 from hocbf import HOCBF, HocbfError
-
-learning = pytest.importorskip("hocbf.learning.fit", reason="hocbf.learning.fit (read_log) is not installed yet")
-from hocbf.learning import TrainConfig, read_log  # noqa: E402
-from hocbf.learning.fit import log_buffer  # noqa: E402
+from hocbf.learning import TrainConfig, read_log
+from hocbf.learning import fit as learning
+from hocbf.learning.fit import log_buffer
 
 FUZZ = settings(deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 SYSTEM = hocbf.make_system("unicycle")

@@ -20,8 +20,6 @@ from hocbf.study import Study, parse_study
 from hocbf.study import folder
 from hocbf.study import results as results_io
 
-pytest.importorskip("hocbf.learning.trainer", reason="hocbf.learning is not installed")
-
 FUZZ = settings(deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 

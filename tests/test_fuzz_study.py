@@ -13,8 +13,6 @@ from hypothesis import strategies as st
 from hocbf import HocbfError
 from hocbf.study import Study, load_study, parse_study
 
-pytest.importorskip("hocbf.learning.trainer", reason="hocbf.learning (TrainConfig) is not installed yet")
-
 FUZZ = settings(deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 
 #: a valid study (every table the loader knows), the seed of the structured mutations
@@ -234,7 +232,6 @@ def test_a_study_that_loads_round_trips_through_toml(tmp_path, raw):
         load_study(path)
     except HocbfError as exc:
         assert str(path) in str(exc)
-
 
 
 def _at(node, path):

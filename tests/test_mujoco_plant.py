@@ -25,13 +25,13 @@ def starts() -> torch.Tensor:
 OMEGA = torch.tensor([[0.0], [0.0], [0.5], [-1.0]], dtype=torch.float64)  # two straight runs, two turns
 
 
-def mismatch(plant, u: float) -> tuple[np.ndarray, np.ndarray]:
+def mismatch(plant, u: float, r: float = 0.1, L: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
     """Final position error / path length and heading error / turned angle, per run, against the unicycle."""
     got = simulate_plant(plant, lambda y, t: OMEGA, starts(), DT, STEPS).x[:, -1]
-    ref = simulate_plant(ModelPlant(make_system("unicycle", r=0.1, L=0.1, u=u)), lambda y, t: OMEGA, starts(),
+    ref = simulate_plant(ModelPlant(make_system("unicycle", r=r, L=L, u=u)), lambda y, t: OMEGA, starts(),
                          DT, STEPS).x[:, -1]
-    path = 0.1 * u * DT * STEPS
-    turned = (0.1 / 0.1) * OMEGA[:, 0].abs() * DT * STEPS
+    path = r * u * DT * STEPS
+    turned = (r / L) * OMEGA[:, 0].abs() * DT * STEPS
     pos = (got[:, :2] - ref[:, :2]).norm(dim=1) / path
     head = (got[:, 2] - ref[:, 2]).abs() / torch.clamp(turned, min=1.0)
     return pos.numpy(), head.numpy()
@@ -47,6 +47,19 @@ def robot():
 
 def test_low_speed_runs_and_turns_match_the_unicycle(robot):
     pos, head = mismatch(robot, 0.5)
+    assert pos.max() < POS_TOL and head.max() < TURN_TOL, (pos, head)
+
+
+@pytest.mark.parametrize("r, L", [(0.1, 0.2), (0.08, 0.25)])
+def test_a_wheel_radius_other_than_the_axle_turns_at_r_over_L(r, L):
+    """``r ≠ L``: a wheel map scaled by ``r/L``, or an XML axle of length ``r``, turns at the wrong rate."""
+    pytest.importorskip("mujoco")
+    from hocbf_plugins.mujoco_unicycle import MujocoUnicycle
+
+    robot = MujocoUnicycle(r=r, L=L, u=0.5)
+    assert f'pos="0 {-L / 2} 0"' in robot.xml and f'pos="0 {L / 2} 0"' in robot.xml  # the axle is L long
+    assert robot.wheel_speeds(np.array([0.4])).tolist() == [[0.7, 0.3]]  # u ± ω/2, whatever r and L
+    pos, head = mismatch(robot, 0.5, r=r, L=L)
     assert pos.max() < POS_TOL and head.max() < TURN_TOL, (pos, head)
 
 

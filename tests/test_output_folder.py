@@ -20,8 +20,6 @@ from hocbf.study import Study, parse_study, reproducible
 from hocbf.study import folder, runner
 from hocbf.study import results as results_io
 
-pytest.importorskip("hocbf.learning.trainer", reason="hocbf.learning is not installed")
-
 #: two cells of well under a second, no training
 SMALL = {
     "study": {"name": "small", "seed": 3},

@@ -9,6 +9,7 @@ import pandas as pd
 import pytest
 import torch
 from conftest import interrupt_at_cell
+from hocbf_plugins.unicycle import Unicycle
 
 from hocbf import ConfigError, make_barrier, make_controller, make_plant, make_system, simulate, simulate_plant
 from hocbf.chain import HOCBF
@@ -54,6 +55,29 @@ def test_model_plant_is_simulate_bit_for_bit(monkeypatch):
         assert torch.equal(getattr(got, name), getattr(ref, name)), name
     assert torch.equal(got.y, ref.x) and not bool(got.nonfinite.any())
     assert float(ref.min_h.min()) < 0.3  # the rollouts meet the obstacle: the comparison covers the filter
+
+
+class DriftingUnicycle(Unicycle):
+    """The unicycle in a current that turns with time, ``ẋ += w·cos t``, ``ẏ += w·sin t``: a time-varying ``f``."""
+
+    defaults = {**Unicycle.defaults, "w": 0.05}
+
+    def f(self, x, t):
+        return super().f(x, t) + self.w * torch.stack([torch.cos(t), torch.sin(t), torch.zeros_like(t)], -1)
+
+
+def test_model_plant_of_a_time_varying_system_is_simulate_bit_for_bit():
+    """``f`` depends on ``t``: a plant whose clock stood still (or ran off) would integrate another current."""
+    real = DriftingUnicycle(u=0.7)
+    filt = unicycle_filter(DriftingUnicycle())
+    ref = simulate(real, filt, starts(), DT, 120, t0=0.4, tol=0.01)
+    plant = ModelPlant(real)
+    got = simulate_plant(plant, filt, starts(), DT, 120, t0=0.4, tol=0.01)
+    for name in ("t", "x", "u", "h", "min_h", "safe", "steps", "infeasible"):
+        assert torch.equal(getattr(got, name), getattr(ref, name)), name
+    assert plant.t.tolist() == pytest.approx([0.4 + 120 * DT] * 8, rel=1e-12)  # the plant's clock ran with it
+    still = simulate(real.with_params(w=0.0), filt, starts(), DT, 120, t0=0.4, tol=0.01)
+    assert float((ref.x[:, -1, :2] - still.x[:, -1, :2]).norm(dim=1).min()) > 0.02  # the current moved them
 
 
 def zero_policy(y, t):

@@ -24,7 +24,6 @@ from hocbf.study import results as results_io
 from hocbf.study import runner
 from hocbf.study.executors import LocalExecutor, RayExecutor
 
-pytest.importorskip("hocbf.learning.trainer", reason="hocbf.learning (train_residuals) is not installed yet")
 needs_ray = pytest.mark.skipif(importlib.util.find_spec("ray") is None,
                                reason="ray is not installed: pip install -e '.[ray]' (the CI does)")
 

@@ -5,31 +5,19 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import pytest
 import torch
 from hypothesis import HealthCheck, assume, given, note, settings
 from hypothesis import strategies as st
+from reference_qp import solve as reference
 
 import hocbf
 from hocbf import HOCBF, RELAXED, OPTIMAL, Barrier, SafetyFilter, System, ZeroResidual
-
-quadprog = pytest.importorskip("quadprog")
 
 F64 = torch.float64
 SETTINGS = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 coord = st.floats(-3.0, 3.0, allow_nan=False)
 speed = st.floats(-1.5, 1.5, allow_nan=False)
 positive = st.floats(0.2, 2.0, allow_nan=False)
-
-
-def reference(k, A, b, lb, ub):
-    """quadprog's ``argmin ½‖u − k‖² s.t. A u >= b, lb <= u <= ub``, or None when it finds the QP infeasible."""
-    m = len(k)
-    C = np.vstack([A, np.eye(m), -np.eye(m)]).T
-    try:
-        return quadprog.solve_qp(np.eye(m), k, C, np.concatenate([b, lb, -ub]), 0)[0]
-    except ValueError:
-        return None
 
 
 @st.composite

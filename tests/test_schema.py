@@ -156,6 +156,7 @@ def test_hocbf_schema_prints_the_json_schema(capsys):
     assert capsys.readouterr().out == reference_markdown()
 
 
+@pytest.mark.engine_free
 @pytest.mark.parametrize("path", STUDIES, ids=lambda p: p.stem)
 def test_shipped_studies_validate_against_the_json_schema(path):
     jsonschema = pytest.importorskip("jsonschema")
@@ -294,7 +295,6 @@ def test_a_study_without_goal_says_so(tmp_path):
     ({"trajectories": 10 ** 9, "steps": 10 ** 6, "capacity": 10 ** 15}, "train.trajectories: the training buffer"),
 ])
 def test_train_settings_are_checked_at_load(tmp_path, train, key):
-    pytest.importorskip("hocbf.learning.trainer")
     lines = "\n".join(f"{k} = {json.dumps(v) if v == v else 'nan'}" for k, v in train.items())
     message = error_of(tmp_path, BASE + f"\n[train]\n{lines}\n")
     assert key in message, message

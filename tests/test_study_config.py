@@ -78,14 +78,21 @@ def test_base_study_loads(tmp_path):
     assert scene.real.params["u"] == 0.7 and scene.nominal.params["u"] == 1.0
 
 
+@pytest.mark.engine_free
 @pytest.mark.parametrize("path", STUDIES, ids=lambda p: p.stem)
 def test_shipped_studies_validate(path):
+    for quick in (False, True):
+        config = load_study(path, quick=quick)
+        assert config.evaluation.starts >= 1 and config.cells
+
+
+@pytest.mark.parametrize("path", STUDIES, ids=lambda p: p.stem)
+def test_shipped_studies_build_their_scene(path):
     if 'name = "policy"' in path.read_text():
         pytest.importorskip("sb3_contrib", reason="the policy controller needs the rl extra")
     for quick in (False, True):
         config = load_study(path, quick=quick)
         build_scene(config, config.cells[0])
-        assert config.evaluation.starts >= 1
 
 
 @pytest.mark.parametrize("text, key", [
@@ -162,7 +169,6 @@ def test_unknown_system_names_file(tmp_path):
 
 
 def test_train_keys_follow_train_config(tmp_path):
-    pytest.importorskip("hocbf.learning.trainer")
     message = error_of(tmp_path, BASE + "\n[train]\nepoch = 3\n")
     assert " train.epoch: unknown key" in message and "epochs" in message
     message = error_of(tmp_path, BASE + '\n[train]\nepochs = "many"\n')
@@ -224,7 +230,6 @@ def test_parse_study_from_dict_names_source():
 
 
 def test_study_checks_train_settings_before_running(tmp_path):
-    pytest.importorskip("hocbf.learning.trainer")
     from hocbf.study import Study
 
     path = write(tmp_path, BASE + "\n[train]\ntrajectories = 2\nrounds = 3\n")

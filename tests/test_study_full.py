@@ -17,7 +17,6 @@ def rows(table, cell):
 
 
 def test_experiment3_learned_is_safe_where_nominal_is_not(tmp_path):
-    pytest.importorskip("hocbf.learning.trainer")
     table = Study.from_file(STUDIES / "experiment3.toml").run(tmp_path, workers=2, progress=False)
     r = rows(table, "u=0.7")
     assert r.loc["nominal", "safe_rate"] <= 0.5  # clearly unsafe
@@ -29,7 +28,6 @@ def test_experiment3_learned_is_safe_where_nominal_is_not(tmp_path):
 def test_experiment1_speed_error_in_r_alone_cannot_make_it_unsafe(tmp_path):
     """With a static obstacle and state feedback, an error in r scales f and g alike: the real closed
     loop follows the nominal path more slowly, so the nominal filter stays as safe as on the nominal model."""
-    pytest.importorskip("hocbf.learning.trainer")
     table = Study.from_file(STUDIES / "experiment1.toml").run(tmp_path, workers=2, progress=False)
     r = rows(table, "r=0.07")
     assert r.loc["nominal", "unsafe"] == 0 and r.loc["oracle", "unsafe"] == 0

@@ -18,7 +18,6 @@ def test_every_paper_study_is_shipped():
 
 @pytest.mark.parametrize("path", STUDIES, ids=lambda p: p.stem)
 def test_quick_run(path, tmp_path, capsys):
-    pytest.importorskip("hocbf.learning.trainer", reason="hocbf.learning (train_residuals) is not installed yet")
     if 'name = "policy"' in path.read_text():
         pytest.importorskip("sb3_contrib", reason="the policy controller needs the rl extra")
     config = load_study(path, quick=True)

@@ -15,8 +15,6 @@ from hocbf.study import results as results_io
 from hocbf.study import runner
 from hocbf.study.scene import build_scene
 
-pytest.importorskip("hocbf.learning.trainer", reason="hocbf.learning (train_residuals) is not installed yet")
-
 COLUMNS = ["study", "cell", "method", "u", "L", "trajectories", "unsafe", "safe_rate", "safe_rate_tol", "goal_rate",
            "min_h", "median_min_h", "qp_infeasible", "train_seconds", "eval_seconds", "residual_rmse"]
 

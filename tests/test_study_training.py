@@ -10,8 +10,6 @@ from hocbf.study import Study, parse_study
 from hocbf.study.methods import ALL_ORDERS
 from hocbf.study.scene import build_scene
 from hocbf.study.training import train_config
-
-pytest.importorskip("hocbf.learning.trainer", reason="hocbf.learning (train_residuals) is not installed yet")
 from hocbf.learning.trainer import make_trainer  # noqa: E402
 
 BASE = {

@@ -1,7 +1,8 @@
 """The output folder of a study run: results table (CSV + Parquet), manifest, trajectories, all written atomically.
 
-    OUT/study.json                 what ran: study name, source, fingerprint, the (quick-merged) TOML, and what
-                                   the run cost (``cost``: wall and CPU time, peak memory, load average)
+    OUT/study.json                 what ran: study name, source, fingerprint, the (quick-merged) TOML, the code and
+                                   library versions (``provenance``), and what the run cost (``cost``: wall and
+                                   CPU time, peak memory, load average)
     OUT/results.csv, .parquet      one row per (cell, method), rewritten after each cell
     OUT/trajectories/cell-NNN.npz  the rollouts of cell NNN per method (for `hocbf plot`)
     OUT/figures/                   written by `hocbf plot` (listed in the manifest's ``figures``)
@@ -25,13 +26,14 @@ import pandas as pd
 
 from .. import __version__
 from ..errors import ConfigError
+from . import provenance
 from .config import StudyConfig
 
 #: columns that measure time: they differ between runs, everything else is bit-for-bit reproducible
 TIMING_COLUMNS = ("train_seconds", "eval_seconds")
 #: what the printed table shows (the files hold every column)
 SHOWN_COLUMNS = ("cell", "method", "trajectories", "unsafe", "safe_rate", "safe_rate_tol", "goal_rate", "min_h",
-                 "median_min_h", "qp_infeasible", "residual_rmse", "train_seconds", "eval_seconds")
+                 "median_min_h", "qp_infeasible", "residual_rmse", "trust", "train_seconds", "eval_seconds")
 
 MANIFEST, CSV, PARQUET, TRAJECTORIES = "study.json", "results.csv", "results.parquet", "trajectories"
 
@@ -95,10 +97,20 @@ def study_files(config: StudyConfig) -> list[str]:
 
 
 def write_manifest(out: Path, config: StudyConfig, figures: Sequence[str] = ()) -> None:
-    """``OUT/study.json``: what produced the results, and the files it writes (``figures``: from `hocbf plot`)."""
+    """``OUT/study.json``: what produced the results, and the files it writes (``figures``: from `hocbf plot`).
+
+    ``provenance``: the code and the library versions of this run (`hocbf.study.provenance`); a resumed run whose
+    earlier cells came from other code or versions keeps theirs in ``provenance_earlier``."""
+    now = provenance.provenance()
+    # a resumed run keeps the results table (a fresh one has deleted it, and its earlier manifest is stale)
+    resumed = (Path(out) / PARQUET).exists() and (Path(out) / MANIFEST).exists()
+    old = read_manifest(out) if resumed else None
+    earlier = [] if old is None else [p for p in [*old.get("provenance_earlier", []), old.get("provenance")]
+                                      if isinstance(p, dict) and p != now]
     data = {"study": config.name, "source": config.source, "fingerprint": config.fingerprint,
-            "quick": config.quick, "hocbf": __version__, "config": config.raw, "files": study_files(config),
-            "figures": sorted(figures)}
+            "quick": config.quick, "hocbf": now["hocbf"] or __version__, "config": config.raw,
+            "files": study_files(config), "figures": sorted(figures), "provenance": now,
+            **({"provenance_earlier": earlier} if earlier else {})}
     _dump_manifest(out, data)
 
 
