@@ -16,21 +16,9 @@ from .safety_filter import FilterResult, SafetyFilter
 from .simulate import Trajectory, rk4_step, simulate
 from .system import System
 from .actuator import ActuatedSystem, with_actuator  # noqa: F401 - a first-order actuator lag as a model
-from . import fastpath as _fastpath  # noqa: E402,F401 - registers the "fast" accelerator (hocbf.compiled)
+from . import fastpath as _fastpath  # noqa: E402,F401 - hocbf.fastpath (its "fast" accelerator: an entry point)
 from .plant import ModelPlant, Plant, simulate_plant  # noqa: E402
 
-
-
-def _mujoco_unicycle(**kwargs):
-    """The ``mujoco-unicycle`` plant (imported when used; the entry point hocbf.plants names it too)."""
-    from hocbf_plugins.mujoco_unicycle import MujocoUnicycle
-
-    return MujocoUnicycle(**kwargs)
-
-
-# built in, like their entry points in pyproject.toml (so that a checkout not reinstalled finds them too)
-register("plants", "model", ModelPlant)
-register("plants", "mujoco-unicycle", _mujoco_unicycle)
 
 __version__ = "0.1.0"
 

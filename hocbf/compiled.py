@@ -1,22 +1,20 @@
-"""The seam between the filter and its accelerators: what a compiled filter step offers, and a registry.
+"""The seam between the filter and its accelerators: what a compiled filter step offers.
 
-`SafetyFilter` and `simulate` know only these protocols. An accelerator (``hocbf.fastpath``, the
-generated-code path) lives above the core, imports it, and registers a factory here under a name;
-the facade ``hocbf/__init__.py`` imports it, and other packages can declare one in the entry point
-group ``hocbf.accelerators``. The core never imports an accelerator.
+`SafetyFilter` and the model plant know only these protocols. An accelerator (``hocbf.fastpath``,
+the generated-code path) lives above the core and imports it; it is a plugin of the group
+``accelerators`` (`hocbf.registry`: the entry point group ``hocbf.accelerators``, or
+``hocbf.register("accelerators", name, factory)``), loaded on a filter's first call. The core never
+imports an accelerator.
 """
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from importlib.metadata import entry_points
 from typing import Any, Protocol
 
 from torch import Tensor
 
 #: the accelerator `SafetyFilter(fast=...)` asks for
 DEFAULT_ACCELERATOR = "fast"
-#: the entry point group scanned for accelerators not registered in-process
-ENTRY_POINT_GROUP = "hocbf.accelerators"
 
 
 class FusedRollout(Protocol):
@@ -44,19 +42,3 @@ class CompiledStep(Protocol):
 
 #: ``factory(filter, strict) → CompiledStep``; ``strict`` is ``fast=True`` (``False``: ``fast="auto"``)
 Accelerator = Callable[[Any, bool], CompiledStep]
-_REGISTRY: dict[str, Accelerator] = {}
-
-
-def register_accelerator(name: str, factory: Accelerator) -> None:
-    """Make ``factory`` the accelerator called ``name`` (the last registration wins)."""
-    _REGISTRY[name] = factory
-
-
-def accelerator(name: str = DEFAULT_ACCELERATOR) -> Accelerator | None:
-    """The accelerator ``name``: registered in-process, else from the ``hocbf.accelerators`` entry points."""
-    if name not in _REGISTRY:
-        for ep in entry_points(group=ENTRY_POINT_GROUP):
-            if ep.name == name:
-                _REGISTRY[name] = ep.load()
-                break
-    return _REGISTRY.get(name)

@@ -14,7 +14,9 @@ class PluginConflictWarning(UserWarning):
     """Two installed distributions declare the same plugin name in one group."""
 
 
-GROUPS = ("systems", "barriers", "controllers", "solvers", "class_k", "residuals", "plants")
+#: every plugin group, each read from the entry point group ``hocbf.<group>`` (``accelerators``: the factories of
+#: `SafetyFilter(fast=...)`, `hocbf.compiled`)
+GROUPS = ("systems", "barriers", "controllers", "solvers", "class_k", "residuals", "plants", "accelerators")
 
 
 @dataclass

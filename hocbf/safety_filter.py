@@ -11,11 +11,12 @@ import torch
 from torch import Tensor
 
 from .chain import HOCBF
-from .compiled import DEFAULT_ACCELERATOR, CompiledStep, FusedRollout, accelerator
+from .compiled import DEFAULT_ACCELERATOR, CompiledStep, FusedRollout
 from .controller import Controller, as_controller
 from .errors import ConfigError, ShapeError
 from .params import RunTimeParams
 from .qp import QPBackend, QPProblem, QPResult
+from .registry import plugins
 from .residual import ResidualModel
 from .solver_choice import choose_solver, too_many_rows
 from .system import System, check_batch
@@ -133,13 +134,14 @@ class SafetyFilter:
         if self.fast is False:
             return None
         if self._step is None:
-            factory = accelerator(DEFAULT_ACCELERATOR)
-            if factory is None:
+            found = plugins("accelerators").get(DEFAULT_ACCELERATOR)
+            if found is None:
                 if self.fast is True:
                     raise ConfigError(f"SafetyFilter(fast=True) needs the {DEFAULT_ACCELERATOR!r} accelerator: "
-                                      "import hocbf (or hocbf.fastpath), which registers it")
+                                      "reinstall hocbf (pip install -e .), whose entry point hocbf.accelerators "
+                                      "declares it, or hocbf.register('accelerators', ...) one")
                 return None
-            self._step = factory(self, self.fast is True)
+            self._step = found.load()(self, self.fast is True)
         return self._step
 
     def describe(self) -> str:

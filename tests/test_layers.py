@@ -5,7 +5,7 @@ import ast
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1] / "hocbf"
-#: the facade re-exports everything (and registers the fast path), so it may import anything
+#: the facade re-exports everything (the fast path too), so it may import anything
 FACADE = "hocbf"
 #: the generated-code layer: above the core, which reaches it only through hocbf.compiled
 FAST_PATH = "hocbf.fastpath"
@@ -111,11 +111,12 @@ def test_the_core_never_imports_the_fast_path() -> None:
     core = [m for m in graph if m != FACADE and not (m == FAST_PATH or m.startswith(FAST_PATH + "."))]
     bad = {m: sorted(d for d in graph[m] if d == FAST_PATH or d.startswith(FAST_PATH + ".")) for m in core}
     assert not {m: d for m, d in bad.items() if d}, bad
-    assert FAST_PATH in graph[FACADE]  # the facade registers it
+    assert FAST_PATH in graph[FACADE]  # the facade re-exports it
 
 
-def test_the_fast_path_registers_through_the_seam() -> None:
-    from hocbf.compiled import DEFAULT_ACCELERATOR, accelerator
+def test_the_fast_path_is_the_registrys_accelerator() -> None:
+    from hocbf.compiled import DEFAULT_ACCELERATOR
     from hocbf.fastpath import accelerate
+    from hocbf.registry import lookup
 
-    assert accelerator(DEFAULT_ACCELERATOR) is accelerate
+    assert lookup("accelerators", DEFAULT_ACCELERATOR) is accelerate

@@ -20,6 +20,37 @@ def test_builtins_come_from_entry_points():
             assert found[name].entry_point is not None and "hocbf" in found[name].origin
 
 
+def test_plants_and_accelerators_come_from_entry_points_like_every_group():
+    from hocbf import registry
+    from hocbf.fastpath import accelerate
+    from hocbf.plant import ModelPlant
+
+    assert set(registry.GROUPS) >= {"systems", "barriers", "controllers", "solvers", "plants", "accelerators"}
+    for group, name in (("plants", "model"), ("plants", "mujoco-unicycle"), ("accelerators", "fast")):
+        found = hocbf.plugins(group)[name]
+        assert found.entry_point is not None and "register()" not in found.origin, (group, name, found.origin)
+    assert registry.lookup("plants", "model") is ModelPlant
+    assert registry.lookup("accelerators", "fast") is accelerate
+
+
+def test_a_registered_accelerator_is_the_one_a_filter_uses():
+    calls = []
+
+    def slow(source, strict):  # an accelerator that always hands the call back to autodiff
+        calls.append(strict)
+        return None
+
+    sys = hocbf.make_system("unicycle")
+    cbf = hocbf.HOCBF.exponential(hocbf.make_barrier("circle", radius=1.0), sys, K=[1, 6])
+    hocbf.register("accelerators", "fast", slow)
+    try:
+        filt = hocbf.SafetyFilter(sys, [cbf], hocbf.make_controller("go-to-goal", system=sys))
+        assert filt.compiled() is None and calls == [False]
+    finally:
+        hocbf.registry.unregister("accelerators", "fast")
+    assert hocbf.SafetyFilter(sys, [cbf], filt.controller).compiled() is not None  # the entry point's again
+
+
 def test_unknown_name_lists_registered_ones():
     with pytest.raises(UnknownPluginError) as err:
         hocbf.make_system("unicylce")

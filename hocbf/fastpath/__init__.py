@@ -1,7 +1,8 @@
 """The fast path: a filter step (and a rollout step) traced once and run as generated code.
 
 A layer above the core: ``SafetyFilter(fast="auto")`` (the default) reaches it only through the
-`hocbf.compiled` seam, where this package registers `accelerate` as the ``"fast"`` accelerator.
+`hocbf.compiled` seam; `accelerate` is the ``"fast"`` plugin of the registry's ``accelerators`` group
+(the entry point ``hocbf.accelerators`` in ``pyproject.toml``).
 The passes, one file each (see ``docs/fastpath.md``): `trace` (aten graph) → `interpret` and the
 `rules_*` tables (scalar `Program`, `scalar`) → `codegen` (C or Python kernel; `network`: a learned
 residual's layers in C) → `cbuild` (build and disk cache) → `plan`/`validate`/`filter` (the runtime
@@ -9,14 +10,11 @@ filter) and `rollout` (fused RK4).
 """
 from __future__ import annotations
 
-from ..compiled import DEFAULT_ACCELERATOR, register_accelerator
 from .cbuild import BuildError, cache_dir, compiler
 from .fallback import FastPathWarning
 from .filter import FastFilter, accelerate, compile_filter
 from .scalar import TraceError
 from .threads import get_threads, set_threads
-
-register_accelerator(DEFAULT_ACCELERATOR, accelerate)
 
 __all__ = ["BuildError", "FastFilter", "FastPathWarning", "TraceError", "accelerate", "cache_dir",
            "compile_filter", "compiler", "get_threads", "set_threads"]
