@@ -5,7 +5,8 @@
 Each entry of `MUTATIONS` is one text substitution in one file of the package (the QP layer and its backends,
 the jet, the HOCBF chain, the conformal margin, the plants, the least-violation driver), with the tests that
 should catch it. The tree (``hocbf/``, ``plugins/``, ``tests/``, ``benchmarks/``, ``studies/``, ``docs/``,
-``pyproject.toml``) is copied once into a temporary folder; each mutation is applied there alone, its tests run
+``pyproject.toml``) of the committed HEAD (``--worktree``: the working tree as it is) is copied once into a
+temporary folder; each mutation is applied there alone, its tests run
 there (``PYTHONPATH`` puts the copy's ``hocbf`` and ``hocbf_plugins`` first), and the file is restored. The
 working tree is never touched.
 
@@ -155,9 +156,14 @@ MUTATIONS: tuple[Mutation, ...] = (
 )
 
 
-def copy_tree(dest: Path) -> None:
-    """The files the tests need, into ``dest``, with ``dest/_pp/hocbf_plugins`` → ``dest/plugins``."""
-    for name in COPIED:
+def copy_tree(dest: Path, worktree: bool = False) -> None:
+    """The files the tests need, into ``dest`` (the committed tree, ``git archive HEAD``; ``worktree``: the
+    working tree as it is), with ``dest/_pp/hocbf_plugins`` → ``dest/plugins``."""
+    if not worktree:
+        archive = subprocess.run(["git", "-C", str(ROOT), "archive", "HEAD", *COPIED], capture_output=True,
+                                 check=True).stdout
+        subprocess.run(["tar", "-x", "-C", str(dest)], input=archive, check=True)
+    for name in COPIED if worktree else ():
         src = ROOT / name
         if src.is_dir():
             shutil.copytree(src, dest / name, ignore=shutil.ignore_patterns("__pycache__", "*.pyc", ".hypothesis"))
@@ -199,6 +205,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--group", nargs="*", default=[], help="run these groups only (qp, lv, jet, chain, margin, plant)")
     p.add_argument("--timeout", type=float, default=300.0, help="seconds per test run (default 300)")
     p.add_argument("--keep", action="store_true", help="keep the temporary copy (its path is printed)")
+    p.add_argument("--worktree", action="store_true", help="copy the working tree (default: the committed HEAD)")
     args = p.parse_args(argv)
     chosen = [m for m in MUTATIONS if (not args.only or any(s in m.name for s in args.only))
               and (not args.group or m.group in args.group)]
@@ -210,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     copy = tmp / "tree"
     copy.mkdir()
     try:
-        copy_tree(copy)
+        copy_tree(copy, args.worktree)
         check_imports(copy)
         print(f"copy: {copy}; {len(chosen)} mutation(s)", flush=True)
         baseline: dict[tuple[str, ...], str] = {}
