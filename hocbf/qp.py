@@ -19,9 +19,17 @@ Where that QP is infeasible, the policy decides (the box stays hard under every 
 Status codes per state: `OPTIMAL` (the hard QP's minimiser), `RELAXED` (the hard QP is infeasible,
 the policy's solution is returned), `INFEASIBLE` (the hard QP is infeasible and no solution is
 returned: the ``raise`` policy, or a kernel that reports it).
+
+One driver applies the policies for every backend (`QPBackend.__call__`, `QPBackend.least_violation`);
+a backend solves a batch of hard-else-relaxed QPs (`QPBackend.solve`). The numpy backends get both
+problems in standard form from `hocbf.relax` and implement only ``solve_qp(P, q, G, h, lb, ub)``; the
+torch backends (closed form, active set: autograd, any device) and the generated C
+(`hocbf.fastpath.dense_qp`) solve them their own way, each tested against this driver.
 """
 from __future__ import annotations
 
+import math
+import warnings
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, replace
 from typing import Literal
@@ -65,6 +73,11 @@ class QPProblem:
     def control_dim(self) -> int:
         return self.u_nom.shape[1]
 
+    def bounds(self) -> tuple[Tensor, Tensor]:
+        """``lb, ub: (B, m)`` in the dtype and device of ``u_nom``, ±inf where none is given."""
+        return tuple(torch.full_like(self.u_nom, fill) if bound is None else bound.to(self.u_nom).expand_as(self.u_nom)
+                     for bound, fill in ((self.lb, -torch.inf), (self.ub, torch.inf)))  # type: ignore[return-value]
+
 
 @dataclass
 class QPResult:
@@ -76,7 +89,9 @@ class QPResult:
 
     @property
     def slack(self) -> Tensor | None:
-        """The violation of each row, ``(B, q)`` (the slack of the relaxed QP, in the units of ``b``)."""
+        """Deprecated: `violation` (the slack of the relaxed QP is the violation of each row, ``(B, q)``)."""
+        warnings.warn("QPResult.slack is deprecated; use QPResult.violation (the same tensor)", DeprecationWarning,
+                      stacklevel=2)
         return self.violation
 
     @property
@@ -107,8 +122,9 @@ def too_many_rows(solver: QPBackend, q: int) -> str | None:
             "'active-set', 'daqp', 'piqp', 'qpsolvers'")
 
 
-#: proximal refinements of least-violation's stage 1 (see `QPBackend.least_violation`)
-REFINE_STEPS = 2
+#: proximal refinements of least-violation's stage 1 (see `QPBackend.least_violation`; the generated C
+#: dense QP takes as many, `hocbf.fastpath.dense_qp.REFINE`): one leaves an O(ε²) error in the violations
+REFINE_STEPS = 1
 
 
 class QPBackend(ABC):
@@ -168,7 +184,7 @@ class QPBackend(ABC):
         pick = lambda t: None if t is None else t.expand_as(problem.u_nom)[bad]  # noqa: E731
         # proximal steps u ← argmin ½‖u − u₁‖² + ρ/2‖s‖²: each shrinks stage 1's O(1/ρ) error in the
         # violation by about 1/ρ, so the held violations are the least ones to rounding
-        for _ in range(REFINE_STEPS):
+        for _ in range(0 if math.isinf(self.least_violation_weight) else REFINE_STEPS):  # inf: stage 1 is exact
             u1 = self.solve(QPProblem(u1, A, b, pick(problem.lb), pick(problem.ub)), self.least_violation_weight).u.to(u1)
         reached = (A @ u1[..., None])[..., 0]
         scale = 1 + u1.abs().amax(-1, keepdim=True)

@@ -218,7 +218,7 @@ class SafetyFilter:
         u_nom = self.nominal(x, t, u_nominal)
         A, b, h = self._constraints_autodiff(x, t)
         result = self.solve(u_nom, A, b, x)
-        return FilterResult(result.u, u_nom, result.status, A, b, h, result.slack)
+        return FilterResult(result.u, u_nom, result.status, A, b, h, result.violation)
 
     def __call__(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None,
                  params: Mapping[str, object] | None = None) -> Tensor:

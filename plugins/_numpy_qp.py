@@ -1,18 +1,59 @@
-"""Tensor ↔ numpy conversion shared by the QP backends that call numpy solvers."""
+"""The base of the QP backends that call a numpy solver state by state: a backend implements only `solve_qp`."""
 from __future__ import annotations
+
+from abc import abstractmethod
 
 import numpy as np
 import torch
-from torch import Tensor
+
+from hocbf.errors import SolverError
+from hocbf.qp import OPTIMAL, RELAXED, QPBackend, QPProblem, QPResult
+from hocbf.relax import StandardQP, hard, relax
 
 
-def as_array(t: Tensor) -> np.ndarray:
-    """``t`` as a C-ordered float64 numpy array on the CPU."""
-    return np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())
+class NumpyQP(QPBackend):
+    """Solves each state's hard QP (`hocbf.relax.hard`) and, where it has none, the relaxed one
+    (`hocbf.relax.relax`) with `solve_qp`; the policies are `QPBackend`'s."""
 
+    #: the weight of a second try where the pure-violation QP (``ρ = inf``) finds nothing (None: no second try)
+    retry_weight: float | None = None
+    #: what to suggest where a relaxed QP, which always has a solution, was not solved
+    advice: str = "try another backend"
 
-def bound_array(bound: Tensor | None, like: np.ndarray, fill: float) -> np.ndarray:
-    """The bound shaped like ``like: (B, m)``; ``fill`` (±inf) where none is given."""
-    if bound is None:
-        return np.full(like.shape, fill)
-    return np.broadcast_to(as_array(bound), like.shape)
+    def solve(self, problem: QPProblem, slack_weight: float | None = None) -> QPResult:
+        """``u: (B, m)``, ``status: (B,)``."""
+        rho = slack_weight or self.slack_weight
+        B, m = problem.batch, problem.control_dim
+        u = np.empty((B, m))
+        status = np.full(B, OPTIMAL, dtype=np.int64)
+        for i, x in enumerate(self.solve_all(hard(problem))):
+            if x is None:
+                status[i] = RELAXED
+            else:
+                u[i] = x
+        bad = np.flatnonzero(status == RELAXED)
+        if bad.size:
+            index = torch.as_tensor(bad, device=problem.u_nom.device)
+            pick = lambda t: None if t is None else t.expand_as(problem.u_nom)[index]  # noqa: E731
+            sub = QPProblem(problem.u_nom[index], problem.A[index], problem.b[index], pick(problem.lb),
+                            pick(problem.ub))
+            retry = None
+            for j, (i, x) in enumerate(zip(bad, self.solve_all(relax(sub, rho)))):
+                if x is None and np.isinf(rho) and self.retry_weight is not None:
+                    retry = retry or relax(sub, self.retry_weight)
+                    x = self.solve_qp(*retry.state(j))
+                if x is None:
+                    raise SolverError(f"{self.name} did not solve the relaxed QP of state {i}, which always has a "
+                                      f"solution; {self.advice}")
+                u[i] = x[:m]
+        like = problem.u_nom
+        return QPResult(u=torch.from_numpy(u).to(like), status=torch.from_numpy(status).to(like.device))
+
+    def solve_all(self, qp: StandardQP) -> list[np.ndarray | None]:
+        """`solve_qp` on each state of ``qp`` (a backend may override it to prepare the batch once)."""
+        return [self.solve_qp(*qp.state(i)) for i in range(len(qp.q))]
+
+    @abstractmethod
+    def solve_qp(self, P: np.ndarray, q: np.ndarray, G: np.ndarray, h: np.ndarray, lb: np.ndarray,
+                 ub: np.ndarray) -> np.ndarray | None:
+        """``argmin ½xᵀPx + qᵀx  s.t.  Gx <= h,  lb <= x <= ub`` (±inf bounds), or None where none is found."""

@@ -32,7 +32,7 @@ class ActiveSetQP(QPBackend):
         k = problem.u_nom
         A, b = problem.A.to(k), problem.b.to(k)
         (B, q, m) = A.shape
-        lb, ub = _bound(problem.lb, k, -torch.inf), _bound(problem.ub, k, torch.inf)
+        lb, ub = problem.bounds()
         eye = torch.eye(m, dtype=k.dtype, device=k.device).expand(B, m, m)
         C = torch.cat([A, eye, -eye], 1)
         d = torch.cat([b, lb, -ub], 1)
@@ -56,13 +56,6 @@ class ActiveSetQP(QPBackend):
             u[bad] = x[:, :m]
         status = torch.where(ok, OPTIMAL, RELAXED).to(torch.int64)
         return QPResult(u=torch.minimum(torch.maximum(u, lb), ub), status=status)
-
-
-def _bound(bound: Tensor | None, like: Tensor, fill: float) -> Tensor:
-    """The bound as ``(B, m)``, ``fill`` (±inf) where none is given."""
-    if bound is None:
-        return torch.full_like(like, fill)
-    return bound.to(like).expand_as(like)
 
 
 def _dual_active_set(C: Tensor, d: Tensor, x0: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:

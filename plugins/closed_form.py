@@ -48,7 +48,7 @@ class ClosedFormQP(QPBackend):
 def _data(problem: QPProblem) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """``k, a: (B, m)``, ``b: (B,)``, ``lb, ub: (B, m)``."""
     k = problem.u_nom
-    lb, ub = _bound(problem.lb, k, -torch.inf), _bound(problem.ub, k, torch.inf)
+    lb, ub = problem.bounds()
     return k, problem.A[:, 0, :].to(k), problem.b[:, 0].to(k), lb, ub
 
 
@@ -62,13 +62,6 @@ def _best(a: Tensor, b: Tensor, lb: Tensor, ub: Tensor) -> tuple[Tensor, Tensor]
 
 def _status(feasible: Tensor) -> Tensor:
     return torch.where(feasible, OPTIMAL, RELAXED).to(torch.int64)
-
-
-def _bound(bound: Tensor | None, like: Tensor, fill: float) -> Tensor:
-    """The bound as ``(B, m)``, ``fill`` (±inf) where none is given."""
-    if bound is None:
-        return torch.full_like(like, fill)
-    return bound.to(like).expand_as(like)
 
 
 def _multiplier(k: Tensor, a: Tensor, b: Tensor, lb: Tensor, ub: Tensor, inv_rho: Tensor) -> Tensor:

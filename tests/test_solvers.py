@@ -1,11 +1,12 @@
 """The QP backends agree with each other, report infeasibility and apply the policies."""
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 from torch import Tensor
 
-from hocbf.errors import ConfigError, InfeasibleError
+from hocbf.errors import ConfigError, InfeasibleError, SolverError
 from hocbf.qp import OPTIMAL, RELAXED, QPBackend, QPProblem, QPResult
 from hocbf_plugins.active_set import ActiveSetQP
 from hocbf_plugins.closed_form import ClosedFormQP
@@ -53,7 +54,7 @@ def _assert_feasible(problem: QPProblem, result: QPResult, tol: float = 1e-8) ->
 def _assert_same(result: QPResult, reference: QPResult, tol: float) -> None:
     assert torch.equal(result.status, reference.status)
     torch.testing.assert_close(result.u, reference.u, atol=tol, rtol=0)
-    torch.testing.assert_close(result.slack, reference.slack, atol=tol, rtol=0)
+    torch.testing.assert_close(result.violation, reference.violation, atol=tol, rtol=0)
 
 
 @pytest.mark.parametrize("m", [1, 2])
@@ -62,7 +63,7 @@ def test_single_constraint_backends_agree(m: int, box: bool) -> None:
     problem = _feasible(200, m, 1, box, seed=m + 10 * box)
     reference = ClosedFormQP()(problem)
     assert reference.infeasible == 0
-    assert reference.u.dtype == torch.float64 and reference.slack.shape == (200, 1)
+    assert reference.u.dtype == torch.float64 and reference.violation.shape == (200, 1)
     for backend in _all():
         result = backend(problem)
         assert result.status.dtype == torch.int64, backend
@@ -96,7 +97,7 @@ def test_closed_form_keeps_dtype() -> None:
     problem = _feasible(50, 2, 1, True, seed=3)
     single = QPProblem(*(t.float() for t in (problem.u_nom, problem.A, problem.b, problem.lb, problem.ub)))
     result = ClosedFormQP()(single)
-    assert result.u.dtype == torch.float32 and result.slack.dtype == torch.float32
+    assert result.u.dtype == torch.float32 and result.violation.dtype == torch.float32
     torch.testing.assert_close(result.u.double(), ClosedFormQP()(problem).u, atol=1e-5, rtol=0)
 
 
@@ -143,7 +144,7 @@ def test_infeasible_states_are_reported_and_relaxed_alike(case) -> None:
     for backend, result in zip(backends, results):
         assert result.infeasible == int(bad.sum()), backend
         assert torch.equal(result.status, torch.where(bad, RELAXED, OPTIMAL))
-        assert (result.slack[~bad] == 0).all() and (result.slack[bad].amax(1) > 0).all()
+        assert (result.violation[~bad] == 0).all() and (result.violation[bad].amax(1) > 0).all()
         _assert_feasible(problem, result)
         # the box stays hard in the relaxed QP
         assert ((result.u >= problem.lb - 1e-8) & (result.u <= problem.ub + 1e-8)).all()
@@ -158,7 +159,7 @@ def test_relaxed_zero_constraint_without_box_keeps_the_nominal_control() -> None
         result = backend(problem)
         assert result.status.tolist() == [RELAXED], backend
         torch.testing.assert_close(result.u, k, atol=1e-7, rtol=0)
-        torch.testing.assert_close(result.slack, problem.b, atol=1e-7, rtol=0)
+        torch.testing.assert_close(result.violation, problem.b, atol=1e-7, rtol=0)
 
 
 def test_policy_raise_raises_on_infeasible_states() -> None:
@@ -202,3 +203,43 @@ def test_unknown_solver_or_setting_is_a_config_error() -> None:
         PiqpQP(eps_absolute=1e-9)
     with pytest.raises(ConfigError, match="primal_tol"):
         DaqpQP(primal_tolerance=1e-9)
+
+
+def test_relax_builds_the_relaxed_qp_in_u_and_s() -> None:
+    from hocbf.relax import relax
+
+    problem = _feasible(5, 2, 3, True, seed=1)
+    qp = relax(problem, 1e6)
+    assert qp.P.shape == (5, 5) and qp.G.shape == (5, 3, 5) and qp.lb.shape == qp.ub.shape == (5, 5)
+    u = problem.u_nom.numpy()
+    s = (problem.b - (problem.A @ problem.u_nom[..., None])[..., 0]).clamp_min(0).numpy()  # the least slack at u
+    for i in range(5):
+        x = np.r_[u[i], s[i]]
+        assert (qp.G[i] @ x <= qp.h[i] + 1e-12).all() and (x[2:] >= qp.lb[i, 2:]).all()
+        assert 0.5 * x @ qp.P @ x + qp.q[i] @ x == pytest.approx(0.5 * (u[i] @ u[i]) - u[i] @ u[i] + 5e5 * s[i] @ s[i])
+
+
+def test_a_solver_that_fails_a_relaxed_qp_raises_a_solver_error() -> None:
+    problem = _feasible(4, 2, 3, True, seed=0)
+    problem.b[:] += 50.0  # infeasible everywhere: the relaxed QP must be solved
+    with pytest.raises(SolverError, match="relaxed QP"):
+        DaqpQP(iter_limit=1)(problem)
+
+
+def test_make_passes_an_error_raised_inside_a_plugin_through() -> None:
+    import hocbf
+    from hocbf.registry import unregister
+
+    class Broken(ClosedFormQP):
+        def __init__(self, policy: str = "least-violation") -> None:
+            raise TypeError("a bug inside the plugin")
+
+    hocbf.register("solvers", "broken-test", Broken)
+    try:
+        with pytest.raises(TypeError, match="a bug inside") as err:
+            hocbf.make_solver("broken-test")
+        assert not isinstance(err.value, ConfigError)
+        with pytest.raises(ConfigError, match="broken-test"):  # a call that does not fit the signature
+            hocbf.make_solver("broken-test", weight=2.0)
+    finally:
+        unregister("solvers", "broken-test")

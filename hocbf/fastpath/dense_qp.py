@@ -19,8 +19,8 @@ each row ``viol: (q,) = max(0, b − A u)`` (in the units of ``b``; 0 where OPTI
   ``A_n, b_n`` are the rows divided by ``‖a_i‖``, so units cancel), then the ``u`` nearest ``k`` at
   that violation (stage 2). Stage 1 is solved as the strictly convex ``min ½‖s‖² + ½ε‖u − k‖²``,
   ``ε = HOCBF_QP_LV_EPS = 1e-8`` (dimensionless), refined by ``HOCBF_QP_REFINE = 1`` proximal step
-  (as `hocbf.qp.QPBackend.least_violation`, which takes 2; one already leaves an O(ε²) error, so the
-  violations are the least ones to rounding), then
+  (as `hocbf.qp.QPBackend.least_violation`, the one driver of every backend: one step leaves an O(ε²)
+  error, so the violations are the least ones to rounding), then
   stage 2 exactly with the violations it found. Stage 1 eliminates ``s = (b_n − A_n u)₊`` and runs a
   primal-dual active set on the violated rows and the bounds (`hocbf_dense_pdas`: m × m Cholesky
   solves, a KKT check at the end; the refinement starts from its sets), falling back to
@@ -53,15 +53,15 @@ from functools import lru_cache
 import numpy as np
 
 from ..errors import ConfigError, SolverError
-from ..qp import LV_EPS
+from ..qp import LV_EPS, REFINE_STEPS
 from . import cbuild
 
 MAXM, MAXQ = 8, 16
 LEAST_VIOLATION, SLACK, RAISE = 0, 1, 2
 POLICY_CODES = {"least-violation": LEAST_VIOLATION, "slack": SLACK, "raise": RAISE}
 FAILED = 3
-#: proximal refinements of least-violation's stage 1 in C (`hocbf.qp.REFINE_STEPS` in torch)
-REFINE = 1
+#: proximal refinements of least-violation's stage 1 in C: as many as `hocbf.qp.QPBackend.least_violation`
+REFINE = REFINE_STEPS
 
 #: the one template: the constants C shares with Python, written before ``hocbf/fastpath/c/dense_qp.c``
 DEFINES = {"HOCBF_QP_MAXM": MAXM, "HOCBF_QP_MAXQ": MAXQ, "HOCBF_QP_LEAST_VIOLATION": LEAST_VIOLATION,

@@ -273,7 +273,7 @@ class FastFilter:
         if not solve:
             return FilterResult(u_nom, u_nom, torch.zeros(B, dtype=torch.int64), A, b, h)
         result = self.source.solve(u_nom, A, b, x)
-        return FilterResult(result.u, u_nom, result.status, A, b, h, result.slack)
+        return FilterResult(result.u, u_nom, result.status, A, b, h, result.violation)
 
     def _extra_inputs(self, kernel: Kernel, x: Tensor, t: Tensor, u_nominal: Tensor | None = None) -> list[Tensor]:
         """The inputs after ``x, t`` in the kernel's order: the packed remainders ``r``, the nominal ``k``
