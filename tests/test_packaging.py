@@ -12,3 +12,11 @@ def test_every_subpackage_is_listed_in_pyproject():
     found = {".".join(p.parent.relative_to(ROOT).parts) for p in (ROOT / "hocbf").rglob("__init__.py")}
     assert found <= listed, f"add {sorted(found - listed)} to [tool.setuptools] packages"
     assert "hocbf_plugins" in listed
+
+
+def test_the_hand_written_c_ships_as_package_data():
+    data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    sources = sorted((ROOT / "hocbf" / "fastpath" / "c").glob("*.c"))
+    assert sources, "hocbf/fastpath/c holds the kernels' C"
+    globs = data["hocbf.fastpath"]
+    assert all(any(p.relative_to(ROOT / "hocbf" / "fastpath").match(g) for g in globs) for p in sources)
