@@ -66,11 +66,12 @@ class DriftingUnicycle(Unicycle):
         return super().f(x, t) + self.w * torch.stack([torch.cos(t), torch.sin(t), torch.zeros_like(t)], -1)
 
 
-def test_model_plant_of_a_time_varying_system_is_simulate_bit_for_bit():
+def test_model_plant_of_a_time_varying_system_is_simulate_bit_for_bit(monkeypatch):
     """``f`` depends on ``t``: a plant whose clock stood still (or ran off) would integrate another current."""
     real = DriftingUnicycle(u=0.7)
     filt = unicycle_filter(DriftingUnicycle())
     ref = simulate(real, filt, starts(), DT, 120, t0=0.4, tol=0.01)
+    step_loop(monkeypatch)  # ModelPlant.step, clock and all
     plant = ModelPlant(real)
     got = simulate_plant(plant, filt, starts(), DT, 120, t0=0.4, tol=0.01)
     for name in ("t", "x", "u", "h", "min_h", "safe", "steps", "infeasible"):
