@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -23,16 +24,21 @@ from .qp import QPProblem
 @dataclass
 class StandardQP:
     """``min ½xᵀPx + qᵀx  s.t.  Gx <= h,  lb <= x <= ub`` per state: ``P: (n, n)`` (one for the batch),
-    ``q, lb, ub: (B, n)``, ``G: (B, r, n)``, ``h: (B, r)``; float64 numpy arrays."""
+    ``q, lb, ub: (B, n)``, ``G: (B, r, n)``, ``h: (B, r)``; torch tensors (differentiable in the problem's
+    data, on its device) or, after `numpy`, float64 numpy arrays."""
 
-    P: np.ndarray
-    q: np.ndarray
-    G: np.ndarray
-    h: np.ndarray
-    lb: np.ndarray
-    ub: np.ndarray
+    P: Any
+    q: Any
+    G: Any
+    h: Any
+    lb: Any
+    ub: Any
 
-    def state(self, i: int) -> tuple[np.ndarray, ...]:
+    def numpy(self) -> StandardQP:
+        """The same QP as C-ordered float64 numpy arrays on the CPU."""
+        return StandardQP(*(as_array(t) for t in (self.P, self.q, self.G, self.h, self.lb, self.ub)))
+
+    def state(self, i: int) -> tuple[Any, ...]:
         """``(P, q, G, h, lb, ub)`` of state ``i``."""
         return self.P, self.q[i], self.G[i], self.h[i], self.lb[i], self.ub[i]
 
@@ -44,9 +50,10 @@ def as_array(t: Tensor) -> np.ndarray:
 
 def hard(problem: QPProblem) -> StandardQP:
     """``min ½‖u − k‖²  s.t.  A u >= b``, the box: ``P = I``, ``q = −k``, ``G = −A``, ``h = −b``."""
-    k, A, b = as_array(problem.u_nom), as_array(problem.A), as_array(problem.b)
-    lb, ub = (as_array(v) for v in problem.bounds())
-    return StandardQP(np.eye(k.shape[1]), -k, -A, -b, lb, ub)
+    k = problem.u_nom
+    lb, ub = problem.bounds()
+    return StandardQP(torch.eye(k.shape[1], dtype=k.dtype, device=k.device), -k, -problem.A.to(k),
+                      -problem.b.to(k), lb, ub)
 
 
 def relax(problem: QPProblem, weight: float) -> StandardQP:
@@ -57,14 +64,30 @@ def relax(problem: QPProblem, weight: float) -> StandardQP:
     for a solver that takes a semidefinite ``P``. The rows are used as given (`QPBackend.__call__`
     normalizes them first, so ``s`` is a distance in the units of ``u``).
     """
-    k, A, b = as_array(problem.u_nom), as_array(problem.A), as_array(problem.b)
-    lb, ub = (as_array(v) for v in problem.bounds())
+    k = problem.u_nom
+    A, b = problem.A.to(k), problem.b.to(k)
+    lb, ub = problem.bounds()
     (B, q, m), pure = A.shape, math.isinf(weight)
-    P = np.diag(np.r_[np.zeros(m), np.ones(q)] if pure else np.r_[np.ones(m), np.full(q, float(weight))])
-    c = np.concatenate([np.zeros_like(k) if pure else -k, np.zeros((B, q))], 1)
-    G = -np.concatenate([A, np.broadcast_to(np.eye(q), (B, q, q))], 2)
-    return StandardQP(P, c, G, -b, np.concatenate([lb, np.zeros((B, q))], 1),
-                      np.concatenate([ub, np.full((B, q), np.inf)], 1))
+    like = {"dtype": k.dtype, "device": k.device}
+    p = torch.cat([torch.zeros(m, **like), torch.ones(q, **like)] if pure else
+                  [torch.ones(m, **like), torch.full((q,), float(weight), **like)])
+    zeros = torch.zeros(B, q, **like)
+    c = torch.cat([torch.zeros_like(k) if pure else -k, zeros], 1)
+    G = -torch.cat([A, torch.eye(q, **like).expand(B, q, q)], 2)
+    return StandardQP(torch.diag(p), c, G, -b, torch.cat([lb, zeros], 1), torch.cat([ub, zeros + torch.inf], 1))
+
+
+def as_rows(qp: StandardQP) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """A torch `StandardQP` with a diagonal ``P > 0`` as ``min ½‖y − y₀‖²  s.t.  C y >= d`` in ``y = D x``
+    (``D = √diag P``): ``C: (B, c, n)``, ``d: (B, c)`` (the rows, then the finite lower and upper bounds;
+    ``±inf`` where a bound is missing in some states), ``y₀: (B, n)`` and ``D: (n,)``."""
+    D = torch.diagonal(qp.P).sqrt()
+    B, n = qp.q.shape
+    scaled = torch.diag(1.0 / D).expand(B, n, n)
+    C = torch.cat([-qp.G / D, scaled, -scaled], 1)
+    d = torch.cat([-qp.h, qp.lb, -qp.ub], 1)
+    keep = torch.isfinite(d).any(0) if B else torch.ones(d.shape[1], dtype=torch.bool, device=d.device)
+    return C[:, keep], d[:, keep], -qp.q / D, D
 
 
 def max_violation(x: np.ndarray, G: np.ndarray, h: np.ndarray, lb: np.ndarray, ub: np.ndarray) -> float:

@@ -26,7 +26,7 @@ class NumpyQP(QPBackend):
         B, m = problem.batch, problem.control_dim
         u = np.empty((B, m))
         status = np.full(B, OPTIMAL, dtype=np.int64)
-        for i, x in enumerate(self.solve_all(hard(problem))):
+        for i, x in enumerate(self.solve_all(hard(problem).numpy())):
             if x is None:
                 status[i] = RELAXED
             else:
@@ -38,9 +38,9 @@ class NumpyQP(QPBackend):
             sub = QPProblem(problem.u_nom[index], problem.A[index], problem.b[index], pick(problem.lb),
                             pick(problem.ub))
             retry = None
-            for j, (i, x) in enumerate(zip(bad, self.solve_all(relax(sub, rho)))):
+            for j, (i, x) in enumerate(zip(bad, self.solve_all(relax(sub, rho).numpy()))):
                 if x is None and np.isinf(rho) and self.retry_weight is not None:
-                    retry = retry or relax(sub, self.retry_weight)
+                    retry = retry or relax(sub, self.retry_weight).numpy()
                     x = self.solve_qp(*retry.state(j))
                 if x is None:
                     raise SolverError(f"{self.name} did not solve the relaxed QP of state {i}, which always has a "

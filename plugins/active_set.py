@@ -6,6 +6,7 @@ from torch import Tensor
 
 from hocbf.errors import SolverError
 from hocbf.qp import OPTIMAL, RELAXED, QPBackend, QPProblem, QPResult
+from hocbf.relax import as_rows, relax
 
 #: a violation below this, relative to the problem's scale, counts as none
 TOL = 1e-12
@@ -22,7 +23,8 @@ class ActiveSetQP(QPBackend):
     reaches 0; a step unbounded in both is a proof of infeasibility. Every state of the batch takes
     one step per pass; the active set found is then solved once more with autograd, so the result
     is differentiable (for a fixed active set). The relaxed QP of ``slack`` (and stage 1 of
-    ``least-violation``) is the same algorithm in ``(u, √ρ s)``. Works on any device.
+    ``least-violation``) is the same algorithm on `hocbf.relax.relax`'s QP in ``(u, √ρ s)``
+    (`hocbf.relax.as_rows`). Works on any device.
     """
 
     name = "active-set"
@@ -40,20 +42,14 @@ class ActiveSetQP(QPBackend):
         u, ok = _dual_active_set(C, d, k, valid)
         bad = torch.nonzero(~ok).flatten()
         if bad.numel():
-            w = (slack_weight or self.slack_weight) ** -0.5
-            n = len(bad)
-            I_q = torch.eye(q, dtype=k.dtype, device=k.device).expand(n, q, q)
-            Z = lambda r, c: torch.zeros(n, r, c, dtype=k.dtype, device=k.device)  # noqa: E731
-            C_r = torch.cat([torch.cat([A[bad], w * I_q], 2), torch.cat([Z(q, m), I_q], 2),
-                             torch.cat([eye[bad], Z(m, q)], 2), torch.cat([-eye[bad], Z(m, q)], 2)], 1)
-            d_r = torch.cat([b[bad], torch.zeros_like(b[bad]), lb[bad], -ub[bad]], 1)
-            x0 = torch.cat([k[bad], torch.zeros_like(b[bad])], 1)
-            x, relaxed = _dual_active_set(C_r, d_r, x0, torch.isfinite(d_r))
+            relaxed_qp = relax(QPProblem(k[bad], A[bad], b[bad], lb[bad], ub[bad]), slack_weight or self.slack_weight)
+            C_r, d_r, y0, D = as_rows(relaxed_qp)
+            y, relaxed = _dual_active_set(C_r, d_r, y0, torch.isfinite(d_r))
             if not bool(relaxed.all()):
                 raise SolverError("active-set found no solution of a relaxed QP, which always has one; "
                                   "check the box (lb <= ub) or use solver='daqp'")
             u = u.clone()
-            u[bad] = x[:, :m]
+            u[bad] = (y / D)[:, :m]
         status = torch.where(ok, OPTIMAL, RELAXED).to(torch.int64)
         return QPResult(u=torch.minimum(torch.maximum(u, lb), ub), status=status)
 

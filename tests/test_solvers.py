@@ -209,7 +209,7 @@ def test_relax_builds_the_relaxed_qp_in_u_and_s() -> None:
     from hocbf.relax import relax
 
     problem = _feasible(5, 2, 3, True, seed=1)
-    qp = relax(problem, 1e6)
+    qp = relax(problem, 1e6).numpy()
     assert qp.P.shape == (5, 5) and qp.G.shape == (5, 3, 5) and qp.lb.shape == qp.ub.shape == (5, 5)
     u = problem.u_nom.numpy()
     s = (problem.b - (problem.A @ problem.u_nom[..., None])[..., 0]).clamp_min(0).numpy()  # the least slack at u
