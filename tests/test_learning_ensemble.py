@@ -216,3 +216,41 @@ def test_an_ensemble_checkpoint_round_trips_and_a_single_network_one_says_what_i
         legacy = load_residuals(path, cbf)[0]
     assert legacy.members == 1
     torch.testing.assert_close(legacy(x, t).delta, old(x, t).delta)
+
+
+def test_training_rows_stop_where_a_rollout_got_away():
+    from hocbf.learning.trainer import kept_steps
+
+    h = torch.tensor([[[2.0, 5.0], [1.0, 4.0], [-1.0, 3.0], [-2.5, 2.0], [-50.0, 1.0]],
+                      [[2.0, 5.0], [1.0, 4.0], [0.5, -4.0], [0.2, -6.0], [0.1, -9.0]],
+                      [[2.0, 5.0], [1.0, 4.0], [0.5, 3.0], [0.2, 2.0], [0.1, 1.0]]], dtype=F64)
+    depth = torch.tensor([2.0, 5.0], dtype=F64)  # the starts' median |h|
+    steps = torch.tensor([4, 4, 3])
+    # run 0 passes -2 (barrier 0) at sample 3; run 1 passes -5 (barrier 1) at sample 3; run 2 never (stopped at 3)
+    assert kept_steps(h, steps, depth).tolist() == [3, 3, 3]
+    assert kept_steps(h, steps, 100 * depth).tolist() == [4, 4, 3]
+
+
+def test_exploration_noise_is_in_each_inputs_units():
+    from hocbf.learning.exploration import ExplorationNoise, input_scale
+
+    class Quadish(hocbf.System):
+        state_dim, control_dim = 1, 2
+        control_bounds = ((0.0, -0.5), (20.0, 0.5))
+
+        def f(self, x, t):
+            return torch.zeros_like(x)
+
+        def g(self, x, t):
+            return torch.ones(x.shape[0], 1, 2, dtype=x.dtype)
+
+    torch.testing.assert_close(input_scale(Quadish()), torch.tensor([10.0, 0.5], dtype=F64))
+    assert input_scale(Quadish(control_bounds=None)) is None
+    unicycle = hocbf.make_system("unicycle")
+    torch.testing.assert_close(input_scale(unicycle), torch.ones(1, dtype=F64))  # |ω| <= 1: unchanged noise
+    from hocbf.controller import as_controller
+
+    zero = as_controller(lambda x, t: torch.zeros(x.shape[0], 2, dtype=x.dtype))
+    noise = ExplorationNoise(zero, 0.3, torch.Generator().manual_seed(0), input_scale(Quadish()))
+    u = noise(torch.zeros(20000, 1, dtype=F64), torch.zeros(20000, dtype=F64))
+    torch.testing.assert_close(u.std(0), torch.tensor([3.0, 0.15], dtype=F64), rtol=0.03, atol=0)

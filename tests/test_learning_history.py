@@ -55,7 +55,7 @@ def _train(history: int):
     plant = ActuatorLag(ModelPlant(NOMINAL), 0.6)
     filt = SafetyFilter(NOMINAL, [CBF], CTRL, solver="closed-form", fast=True)
     cfg = TrainConfig(trajectories=12, rounds=1, steps=150, hidden=(32, 32), epochs=20, min_steps=400,
-                      history=history, seed=0, margin_policy="warn")
+                      history=history, seed=0, margin_policy="warn", calib_rollouts=0)  # RMSE on the same rollouts
     with pytest.warns(UserWarning):
         return train_residuals(plant, filt, _starts, cfg, goal=BoxGoal((2.5, 2.5), 0.25))
 

@@ -124,9 +124,10 @@ def test_experiment3_learned_with_margin_is_strictly_safe():
                             check_start=False)
         rates[name] = (traj.safe_rate, float(traj.safe_within(0.01).double().mean()))
     assert result.margins[0] > 0
-    cov = result.coverage[0]  # the paper's 40 trajectories hold out 10; 7 reach the boundary rows
-    assert (cov["n"], cov["nominal"], cov["scope"]) == (7, 0.95, "trajectory")
-    assert cov["achieved"] == pytest.approx(7 / 8) and cov["margin"] == result.margins[0]
+    cov = result.coverage[0]  # 20 calibration rollouts under the final filter: each one is a score
+    assert (cov["n"], cov["nominal"], cov["scope"]) == (20, 0.95, "trajectory")
+    assert cov["achieved"] == pytest.approx(20 / 21) and cov["margin"] == result.margins[0]
+    assert cov["kappa"] > 0  # the ensemble's margin: κ·s(x)
     assert result.residuals[0].margin_calibration == cov
     assert rates["margin"][0] >= 0.96, rates
     assert rates["nomargin"][1] >= 0.9, rates  # without the margin it grazes: safe at tolerance, not strictly

@@ -196,16 +196,18 @@ def margin_calibration(cbf: HOCBF, residual: ResidualModel | None, rows: dict[st
     if ensemble is not None:  # locally adaptive: |error| / s(x)
         scale = effective_spread(ensemble, pick["x"], pick["t"], None if past is None else past[idx])
         errors = errors / scale
+    if not bool(torch.isfinite(errors).all()):
+        bad = int(torch.nonzero(~torch.isfinite(errors))[0])
+        raise ConfigError(f"conformal margin of {cbf.barrier.name}: the constraint error of held-out row {bad} is "
+                          "NaN/inf; the held-out rows hold non-finite or overflowing values")
     if scope == "trajectory":
         if "trajectory" not in rows:
             raise ConfigError("margin scope 'trajectory' needs a trajectory column in the calibration rows")
-        _, group = torch.unique(rows["trajectory"][idx], return_inverse=True)
-        errors = torch.full((int(group.max()) + 1,), -torch.inf, dtype=errors.dtype).scatter_reduce(
-            0, group, errors, reduce="amax")
-    if not bool(torch.isfinite(errors).all()):
-        bad = int(torch.nonzero(~torch.isfinite(errors))[0])
-        raise ConfigError(f"conformal margin of {cbf.barrier.name}: the constraint error of held-out {scope} {bad} is "
-                          "NaN/inf; the held-out rows hold non-finite or overflowing values")
+        # every held-out run is scored: one that never comes near the boundary scores −inf (it is covered by
+        # any margin, as a new such run would be), so the n runs stay the exchangeable sample
+        runs, group = torch.unique(rows["trajectory"], return_inverse=True)
+        errors = torch.full((len(runs),), -torch.inf, dtype=errors.dtype).scatter_reduce(
+            0, group[idx], errors, reduce="amax")
     what = f"conformal margin of {cbf.barrier.name} ({scope} scores)"
     eps = max(0.0, conformal_quantile(errors, quantile, policy, what))
     rank, achieved = conformal_rank(errors.numel(), quantile)

@@ -8,6 +8,7 @@ A held-out set of trajectories measures the RMSE and calibrates the margin.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import importlib
 import logging
 import math
@@ -30,8 +31,8 @@ from hocbf.simulate import simulate
 from hocbf.system import System
 
 from .buffer import ReplayBuffer
-from .ensemble import FLOOR, TRUST_QUANTILE, check_members, spread
-from .exploration import ExplorationNoise
+from .ensemble import FLOOR, TRUST_FACTOR, TRUST_QUANTILE, check_members, spread
+from .exploration import ExplorationNoise, input_scale
 from .margin import POLICIES, SCOPES, margin_calibration
 from .history import HistoryResidual
 from .mlp import ACTIVATIONS, DTYPES, MLPResidual
@@ -47,7 +48,8 @@ class TrainConfig:
     """Settings of a residual training (the defaults are the paper's experiment: 40 trajectories, 2×200 tanh).
 
     Rollouts: ``trajectories`` in ``rounds`` batches of at most ``steps`` steps of ``dt``, with
-    ``exploration_std`` Gaussian noise on the nominal control. Fitting: ``epochs`` per round over
+    ``exploration_std`` Gaussian noise on the nominal control, times each input's half-range where the
+    system has an input box (`input_scale`); a rollout's rows stop where it got away (`kept_steps`). Fitting: ``epochs`` per round over
     the whole buffer (more on a small buffer, to make at least ``min_steps`` optimizer steps),
     ``batch_size``, Adam (``lr``, ``weight_decay``) with a cosine decay to
     ``lr·min_lr_ratio``. Targets: ``diff_method`` (``"central"``/``"savgol"``), ``diff_step``,
@@ -304,13 +306,23 @@ def new_residual(cbf: HOCBF, config: TrainConfig, seed: int) -> MLPResidual:
 @torch.no_grad()
 def set_trust_level(model: MLPResidual, rows: dict[str, Tensor]) -> None:
     """An ensemble's spread floor and trust level from its training ``rows``: the floor is `FLOOR` × their
-    median spread, the level their `TRUST_QUANTILE` quantile (a model of one network has neither)."""
+    median spread, the level `TRUST_FACTOR` × their `TRUST_QUANTILE` quantile (one network has neither)."""
     if model.members == 1 or len(rows["x"]) == 0:
         return
     d, sigma = model._members(rows["x"], rows["t"], rows.get("history"))
     raw = spread(d, sigma, model.chain_weights, model.u_bound)
     model.spread_floor.fill_(FLOOR * float(raw.median()) + 1e-12 * float(model.out_scale.abs().max()))
-    model.trust_level.fill_(float(torch.quantile(raw + model.spread_floor, TRUST_QUANTILE)))
+    model.trust_level.fill_(TRUST_FACTOR * float(torch.quantile(raw + model.spread_floor, TRUST_QUANTILE)))
+
+
+def kept_steps(h: Tensor, steps: Tensor, depth: Tensor) -> Tensor:
+    """The steps of each training rollout worth learning from: ``(B,)``, up to its first sample where some
+    barrier is deeper in its unsafe set than the starts are inside their safe one (``h_i < −depth_i``,
+    ``h: (B, T+1, q)``, ``depth: (q,)``). Past it the run has got away: a quadrotor falling through
+    the floor spins and drops for metres, rows whose scales would swamp the ones near the boundary."""
+    deep = (h < -depth.to(h)).any(-1)  # (B, T+1)
+    first = torch.where(deep.any(1), deep.int().argmax(1), torch.full_like(steps, h.shape[1]))
+    return torch.minimum(steps, first.to(steps))
 
 
 def split_counts(total: int, parts: int) -> list[int]:
@@ -382,11 +394,13 @@ def train_residuals(real: System | Plant, nominal_filter: SafetyFilter, sample_s
         n_calib = min(config.trajectories - 1, max(1, math.ceil(config.calib_fraction * config.trajectories)))
         calib = np.sort(np.random.default_rng(config.seed).permutation(config.trajectories)[:n_calib])
         fitted = [False] * len(cbfs)
+        depth: list[Tensor] = []  # per barrier, the median |h| at the first round's starts
+        scale = input_scale(nominal_filter.system)  # exploration in each input's units
 
         def collect(n: int, residuals: list | None) -> np.ndarray:
             """Roll ``n`` trajectories out under the nominal filter with ``residuals`` (no margin) and the
             exploration noise, differentiate them and store them; their ids."""
-            explore = ExplorationNoise(nominal_filter.controller, config.exploration_std, noise_gen)
+            explore = ExplorationNoise(nominal_filter.controller, config.exploration_std, noise_gen, scale)
             filt = SafetyFilter(nominal_filter.system, cbfs, explore, nominal_filter.solver, residuals,
                                 **_fast(nominal_filter))
             x0 = sample_starts(n, starts_gen)
@@ -397,6 +411,10 @@ def train_residuals(real: System | Plant, nominal_filter: SafetyFilter, sample_s
                 else:
                     traj = simulate(real, filt, x0, config.dt, config.steps, t0=t0, goal=goal,
                                     stop_on_goal=goal is not None, check_start=False)
+            if traj.h is not None and traj.h.shape[-1] == len(cbfs):
+                if not depth:
+                    depth.append(traj.h[:, 0].abs().median(0).values.clamp(min=1e-12))
+                traj = dataclasses.replace(traj, steps=kept_steps(traj.h, traj.steps, depth[0]))
             ids = buffer.new_trajectory_ids(n)
             for i, cbf in enumerate(cbfs):
                 sigma = None if state_noise is None else barrier_noise(cbf.barrier, traj.x, traj.t, traj.steps,
