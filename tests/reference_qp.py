@@ -3,7 +3,8 @@
     min ½‖u − k‖²  s.t.  A u >= b,  lb <= u <= ub
 
 `solve` gives quadprog's minimiser of one QP (or None where quadprog finds it infeasible), `solve_batch` the same
-for a batch, `least_violations` the row-normalized violations of the least-violation relaxation, and
+for a batch, `least_violations` the row-normalized violations of the least-violation relaxation, `slack_solve`
+the ``slack`` policy's minimiser, and
 `box_margin` how far one row is from infeasible on the box (exact, no solver). The tests and the benchmarks'
 exactness checks (``benchmarks/problems.py``) import it from here.
 """
@@ -50,6 +51,21 @@ def least_violations(k: np.ndarray, A: np.ndarray, b: np.ndarray, lb: np.ndarray
     x = quadprog.solve_qp(P, np.r_[eps * np.asarray(k, dtype=np.float64), np.zeros(q)], np.vstack(rows).T,
                           np.concatenate([bn, np.zeros(q), lb, -ub]), 0)[0]
     return np.maximum(bn - An @ x[:m], 0.0)
+
+
+def slack_solve(k: np.ndarray, A: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.ndarray,
+                rho: float) -> np.ndarray:
+    """``u: (m,)`` of the ``slack`` policy's QP: ``min ½‖u − k‖² + ½ρ‖s‖²`` over ``(u, s)`` with row-normalized
+    ``A_n u + s >= b_n``, ``s >= 0`` and the box."""
+    m, q = len(k), len(b)
+    norm = np.linalg.norm(A, axis=1)
+    norm[norm == 0] = 1.0
+    An, bn = A / norm[:, None], b / norm
+    P = np.diag(np.r_[np.ones(m), np.full(q, rho)])
+    rows = [np.hstack([An, np.eye(q)]), np.eye(q, m + q, m), np.eye(m, m + q), -np.eye(m, m + q)]
+    x = quadprog.solve_qp(P, np.r_[np.asarray(k, dtype=np.float64), np.zeros(q)], np.vstack(rows).T,
+                          np.concatenate([bn, np.zeros(q), lb, -ub]), 0)[0]
+    return x[:m]
 
 
 def box_margin(a: np.ndarray, b: float, lb: np.ndarray, ub: np.ndarray) -> float:

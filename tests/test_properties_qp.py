@@ -7,7 +7,7 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from reference_qp import box_margin, least_violations, solve
+from reference_qp import box_margin, least_violations, slack_solve, solve
 
 import hocbf
 from hocbf.qp import OPTIMAL, RELAXED, QPProblem
@@ -95,3 +95,26 @@ def test_general_backends_equal_quadprog_and_satisfy_constraints(solver, prob):
     else:
         viol = np.maximum(b - A @ u, 0.0) / row_norms(A)
         assert np.linalg.norm(viol) <= least + 1e-6 * (1 + least)
+
+
+def test_closed_form_feasibility_is_exact_to_the_problems_scale():
+    """A row the box meets by 1e-9 (relative) is feasible, one it misses by 1e-6 is not, at every scale of ``a, b``."""
+    for scale in (1e-3, 1.0, 1e6):
+        for b, want in ((1 - 1e-9, OPTIMAL), (1 + 1e-6, RELAXED)):
+            prob = (np.array([0.0]), np.array([[scale]]), np.array([scale * b]), np.array([-1.0]), np.array([1.0]))
+            res = hocbf.make_solver("closed-form")(as_problem(*prob))
+            assert int(res.status[0]) == want, (scale, b)
+            assert float(res.u[0, 0]) == pytest.approx(min(b, 1.0), abs=1e-12)
+
+
+@settings(max_examples=40, deadline=None)
+@given(problems(max_q=1, infeasible=True))
+@pytest.mark.parametrize("solver", ["closed-form", "active-set"])
+def test_slack_policy_equals_quadprogs_relaxed_qp(solver, prob):
+    """``policy="slack"``: ``min ½‖u − k‖² + ½ρ s²`` with ``a_n·u + s >= b_n``, ``s >= 0`` and the box (ρ = 1e3)."""
+    k, A, b, lb, ub = prob
+    rho = 1e3
+    res = hocbf.make_solver(solver, policy="slack", slack_weight=rho)(as_problem(*prob))
+    ref = slack_solve(k, A, b, lb, ub, rho)
+    assert int(res.status[0]) == RELAXED
+    np.testing.assert_allclose(res.u[0].numpy(), ref, atol=1e-7)
