@@ -38,6 +38,10 @@ class StandardQP:
         """The same QP as C-ordered float64 numpy arrays on the CPU."""
         return StandardQP(*(as_array(t) for t in (self.P, self.q, self.G, self.h, self.lb, self.ub)))
 
+    def take(self, index: Any) -> StandardQP:
+        """The states ``index`` of the batch (``P`` is shared)."""
+        return StandardQP(self.P, self.q[index], self.G[index], self.h[index], self.lb[index], self.ub[index])
+
     def state(self, i: int) -> tuple[Any, ...]:
         """``(P, q, G, h, lb, ub)`` of state ``i``."""
         return self.P, self.q[i], self.G[i], self.h[i], self.lb[i], self.ub[i]
@@ -48,12 +52,25 @@ def as_array(t: Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.detach().to("cpu", torch.float64).numpy())
 
 
+def _ops(like: Any) -> tuple[Any, Any, Any, Any]:
+    """``cat, eye, zeros, full`` for torch tensors or numpy arrays (the numpy backends build their QPs in
+    numpy: a torch op on CPU threads leaves them spinning, which halves a state-by-state solver's speed)."""
+    if isinstance(like, np.ndarray):
+        return (lambda ts, axis: np.concatenate(ts, axis)), (lambda n: np.eye(n)), (lambda *shape: np.zeros(shape)), (
+            lambda shape, v: np.full(shape, v))
+    kw = {"dtype": like.dtype, "device": like.device}
+    return (lambda ts, axis: torch.cat(ts, axis)), (lambda n: torch.eye(n, **kw)), (
+        lambda *shape: torch.zeros(*shape, **kw)), (lambda shape, v: torch.full(shape, v, **kw))
+
+
 def hard(problem: QPProblem) -> StandardQP:
-    """``min ½‖u − k‖²  s.t.  A u >= b``, the box: ``P = I``, ``q = −k``, ``G = −A``, ``h = −b``."""
+    """``min ½‖u − k‖²  s.t.  A u >= b``, the box: ``P = I``, ``q = −k``, ``G = −A``, ``h = −b``.
+
+    In torch, or in numpy where the problem's tensors are numpy arrays (`numpy_problem`)."""
     k = problem.u_nom
-    lb, ub = problem.bounds()
-    return StandardQP(torch.eye(k.shape[1], dtype=k.dtype, device=k.device), -k, -problem.A.to(k),
-                      -problem.b.to(k), lb, ub)
+    lb, ub = _bounds(problem)
+    _, eye, _, _ = _ops(k)
+    return StandardQP(eye(k.shape[1]), -k, -problem.A, -problem.b, lb, ub)
 
 
 def relax(problem: QPProblem, weight: float) -> StandardQP:
@@ -62,19 +79,35 @@ def relax(problem: QPProblem, weight: float) -> StandardQP:
     ``weight = ρ``: the ``slack`` policy (and stage 1 of ``least-violation`` at ``ρ = 1/LV_EPS``);
     ``weight = inf``: the pure violation ``min ½‖s‖²`` (``P = diag(0, I)``, ``q = 0``), stage 1 exactly,
     for a solver that takes a semidefinite ``P``. The rows are used as given (`QPBackend.__call__`
-    normalizes them first, so ``s`` is a distance in the units of ``u``).
+    normalizes them first, so ``s`` is a distance in the units of ``u``). In torch (differentiable, on the
+    problem's device), or in numpy where the problem's tensors are numpy arrays (`numpy_problem`).
     """
-    k = problem.u_nom
-    A, b = problem.A.to(k), problem.b.to(k)
-    lb, ub = problem.bounds()
+    k, A, b = problem.u_nom, problem.A, problem.b
+    lb, ub = _bounds(problem)
+    cat, eye, zeros, full = _ops(k)
     (B, q, m), pure = A.shape, math.isinf(weight)
-    like = {"dtype": k.dtype, "device": k.device}
-    p = torch.cat([torch.zeros(m, **like), torch.ones(q, **like)] if pure else
-                  [torch.ones(m, **like), torch.full((q,), float(weight), **like)])
-    zeros = torch.zeros(B, q, **like)
-    c = torch.cat([torch.zeros_like(k) if pure else -k, zeros], 1)
-    G = -torch.cat([A, torch.eye(q, **like).expand(B, q, q)], 2)
-    return StandardQP(torch.diag(p), c, G, -b, torch.cat([lb, zeros], 1), torch.cat([ub, zeros + torch.inf], 1))
+    P = eye(m + q)
+    P[:m, :m] *= 0.0 if pure else 1.0
+    P[m:, m:] *= 1.0 if pure else float(weight)
+    none = zeros(B, q)
+    c = cat([zeros(*k.shape) if pure else -k, none], 1)
+    G = -cat([A, eye(q)[None].repeat(B, 0) if isinstance(A, np.ndarray) else eye(q).expand(B, q, q)], 2)
+    return StandardQP(P, c, G, -b, cat([lb, none], 1), cat([ub, full((B, q), math.inf)], 1))
+
+
+def _bounds(problem: QPProblem) -> tuple[Any, Any]:
+    """`QPProblem.bounds`, also for numpy arrays."""
+    k = problem.u_nom
+    if not isinstance(k, np.ndarray):
+        return problem.bounds()
+    return tuple(np.full_like(k, fill) if v is None else np.ascontiguousarray(np.broadcast_to(v, k.shape))
+                 for v, fill in ((problem.lb, -np.inf), (problem.ub, np.inf)))
+
+
+def numpy_problem(problem: QPProblem) -> QPProblem:
+    """The problem with float64 numpy arrays on the CPU in place of its tensors (for `hard`, `relax`)."""
+    return QPProblem(*(None if t is None else as_array(t) for t in (problem.u_nom, problem.A, problem.b,
+                                                                     problem.lb, problem.ub)))
 
 
 def as_rows(qp: StandardQP) -> tuple[Tensor, Tensor, Tensor, Tensor]:

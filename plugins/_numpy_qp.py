@@ -8,7 +8,7 @@ import torch
 
 from hocbf.errors import SolverError
 from hocbf.qp import OPTIMAL, RELAXED, QPBackend, QPProblem, QPResult
-from hocbf.relax import StandardQP, hard, relax
+from hocbf.relax import StandardQP, hard, numpy_problem, relax
 
 
 class NumpyQP(QPBackend):
@@ -24,23 +24,20 @@ class NumpyQP(QPBackend):
         """``u: (B, m)``, ``status: (B,)``."""
         rho = slack_weight or self.slack_weight
         B, m = problem.batch, problem.control_dim
+        data = numpy_problem(problem)  # built in numpy: no torch threads left spinning beside the solver
         u = np.empty((B, m))
         status = np.full(B, OPTIMAL, dtype=np.int64)
-        for i, x in enumerate(self.solve_all(hard(problem).numpy())):
+        for i, x in enumerate(self.solve_all(hard(data))):
             if x is None:
                 status[i] = RELAXED
             else:
                 u[i] = x
         bad = np.flatnonzero(status == RELAXED)
         if bad.size:
-            index = torch.as_tensor(bad, device=problem.u_nom.device)
-            pick = lambda t: None if t is None else t.expand_as(problem.u_nom)[index]  # noqa: E731
-            sub = QPProblem(problem.u_nom[index], problem.A[index], problem.b[index], pick(problem.lb),
-                            pick(problem.ub))
-            retry = None
-            for j, (i, x) in enumerate(zip(bad, self.solve_all(relax(sub, rho).numpy()))):
+            relaxed, retry = relax(data, rho).take(bad), None
+            for j, (i, x) in enumerate(zip(bad, self.solve_all(relaxed))):
                 if x is None and np.isinf(rho) and self.retry_weight is not None:
-                    retry = retry or relax(sub, self.retry_weight).numpy()
+                    retry = retry or relax(data, self.retry_weight).take(bad)
                     x = self.solve_qp(*retry.state(j))
                 if x is None:
                     raise SolverError(f"{self.name} did not solve the relaxed QP of state {i}, which always has a "

@@ -26,7 +26,7 @@ class DaqpQP(NumpyQP):
     """A `daqp.Model` per problem structure (``P`` and the sizes), set up once, then updated.
 
     Each solve starts from the previous state's active set. The bounds enter as DAQP's simple
-    bounds, the rows as ``-inf <= G x <= h``.
+    bounds, the rows as ``-h <= -G x <= inf``.
 
     Args:
         **settings: DAQP settings (keys of ``daqp.Model().settings``), e.g. ``iter_limit=100``;
@@ -47,28 +47,29 @@ class DaqpQP(NumpyQP):
 
     def solve_all(self, qp: StandardQP) -> list[np.ndarray | None]:
         """`solve_qp` on each state, DAQP's bounds stacked once for the batch."""
-        upper, lower = _stacked(qp.ub, qp.h), _stacked(qp.lb, np.full(qp.h.shape, -np.inf))
-        key = (qp.P.tobytes(), qp.G.shape[1:])
-        return [self._solve(key, qp.P, qp.q[i], qp.G[i], upper[i], lower[i]) for i in range(len(qp.q))]
+        upper, lower = _stacked(qp.ub, np.full(qp.h.shape, np.inf)), _stacked(qp.lb, -qp.h)
+        key, A = (qp.P.tobytes(), qp.G.shape[1:]), -qp.G
+        return [self._solve(key, qp.P, qp.q[i], A[i], upper[i], lower[i]) for i in range(len(qp.q))]
 
     def solve_qp(self, P: np.ndarray, q: np.ndarray, G: np.ndarray, h: np.ndarray, lb: np.ndarray,
                  ub: np.ndarray) -> np.ndarray | None:
         """DAQP's ``x``, or None where it reports no optimum."""
-        return self._solve((P.tobytes(), G.shape), P, q, G, _stacked(ub, h), _stacked(lb, np.full(h.shape, -np.inf)))
+        return self._solve((P.tobytes(), G.shape), P, q, -G, _stacked(ub, np.full(h.shape, np.inf)), _stacked(lb, -h))
 
-    def _solve(self, key: tuple, P: np.ndarray, q: np.ndarray, G: np.ndarray, upper: np.ndarray,
+    def _solve(self, key: tuple, P: np.ndarray, q: np.ndarray, A: np.ndarray, upper: np.ndarray,
                lower: np.ndarray) -> np.ndarray | None:
         """From the model cached for ``key``: DAQP's bounds are first the simple bounds (all variables;
-        ±inf where none), then the rows."""
+        ±inf where none), then the rows as ``−h <= A x = −G x <= inf`` (DAQP takes about half as long on
+        ``b <= A u`` as on ``−A u <= −b``)."""
         model = self._models.get(key)
         if model is None:
             model = daqp.Model()
             model.settings = self.settings
-            flag, _ = model.setup(P, q, G, upper, lower)
+            flag, _ = model.setup(P, q, A, upper, lower)
             if flag >= 0:  # a failed setup leaves no usable model
                 self._models[key] = model
         else:
-            flag = model.update(f=q, A=G, bupper=upper, blower=lower)
+            flag = model.update(f=q, A=A, bupper=upper, blower=lower)
         if flag < 0:  # DAQP's presolve found the QP infeasible (a zero row with h < 0)
             return None
         x, _, exitflag, _ = model.solve()
