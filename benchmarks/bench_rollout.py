@@ -35,6 +35,17 @@ def test_rollout(benchmark, fast, learned):
     benchmark.pedantic(_rollout, args=(filt, real, x0), rounds=5 if fast else 2, iterations=1)
 
 
+def test_rollout_ensemble(benchmark):
+    """The learned rollout with the default ensemble of 5 networks (its margin is their spread, computed in
+    torch: the ensemble is not fused); target: at most 2x the single fused network's rollout."""
+    filt, real = experiment3(fast=True, learned=True, members=5)
+    x0 = starts(N)
+    _rollout(filt, real, x0)
+    benchmark.group = "4-rollout-exp3-learned"
+    benchmark.extra_info = {"states": N * STEPS, "members": 5}
+    benchmark.pedantic(_rollout, args=(filt, real, x0), rounds=3, iterations=1)
+
+
 @pytest.mark.parametrize("threads", [2])
 def test_rollout_learned_threads(benchmark, threads):
     """The learned rollout with the kernel's loop on ``threads`` threads (`hocbf.fastpath.set_threads`;

@@ -54,8 +54,9 @@ def experiment2_filter(solver: str = "daqp", fast: bool = False) -> SafetyFilter
     return SafetyFilter(system, cbfs, ctrl, solver=solver, fast=fast)
 
 
-def experiment3(fast: bool = False, learned: bool = False) -> tuple[SafetyFilter, hocbf.System]:
-    """Experiment 3's filter (optionally with an untrained 2×200 MLP residual) and the real system."""
+def experiment3(fast: bool = False, learned: bool = False, members: int = 1) -> tuple[SafetyFilter, hocbf.System]:
+    """Experiment 3's filter (optionally with an untrained 2×200 MLP residual, or an ensemble of ``members``
+    of them with a calibrated-looking margin) and the real system."""
     system = hocbf.make_system("unicycle")
     bar = hocbf.make_barrier("moving-circle", center=(-2.0, 0.0), velocity=(0.06, 0.0), radius=0.5)
     cbf = HOCBF.exponential(bar, system, K=K)
@@ -65,11 +66,17 @@ def experiment3(fast: bool = False, learned: bool = False) -> tuple[SafetyFilter
         from hocbf.learning.mlp import MLPResidual
 
         torch.manual_seed(0)
-        model = MLPResidual.for_hocbf(cbf)
-        last = [m for m in model.modules() if isinstance(m, torch.nn.Linear)][-1]
+        model = MLPResidual.for_hocbf(cbf, members=members)
         with torch.no_grad():  # small outputs, as a trained remainder's (an untrained one drives chaos)
-            last.weight.mul_(0.01)
-            last.bias.zero_()
+            if members == 1:
+                last = [m for m in model.modules() if isinstance(m, torch.nn.Linear)][-1]
+                last.weight.mul_(0.01)
+                last.bias.zero_()
+            else:
+                model.net.weights[-1].mul_(0.01)
+                model.net.biases[-1].zero_()
+                model.kappa.fill_(2.0)
+                model.trust_level.fill_(1.0)
         filt = filt.with_residuals([model])
     return filt, system.with_params(u=0.7)
 

@@ -51,13 +51,10 @@ class Finding:
 @torch.no_grad()
 def model_checks(cbf: Any, model: Any, rows: Mapping[str, Tensor]) -> dict[str, float]:
     """``out_of_data`` and ``gain_flip`` shares of held-out ``rows`` (``x, t``, optionally ``history``) for one barrier."""
-    from .trainer import residual_targets
-
     x, t, past = rows["x"], rows["t"], rows.get("history")
     if len(x) == 0:
         return {"out_of_data": float("nan"), "gain_flip": float("nan")}
-    data, _ = residual_targets(cbf, dict(rows))
-    gain = data["gain"].to(x.dtype)  # the nominal L_g ĥ^(r−1): (N, m)
+    gain = cbf.jet(x, t).gain.to(x.dtype)  # the nominal L_g ĥ^(r−1): (N, m)
     ensemble = int(getattr(model, "members", 1)) > 1
     if ensemble:
         s = model.uncertainty(x, t, past)
