@@ -81,6 +81,16 @@ def test_model_plant_of_a_time_varying_system_is_simulate_bit_for_bit(monkeypatc
     assert float((ref.x[:, -1, :2] - still.x[:, -1, :2]).norm(dim=1).min()) > 0.02  # the current moved them
 
 
+def test_rk4_evaluates_a_time_varying_f_at_its_stage_times():
+    """``ẋ = w cos t`` (the robot standing, ``u = 0``): one step is Simpson's rule, exact to ``dt⁵``, not ``dt²``."""
+    plant = ModelPlant(DriftingUnicycle(u=0.0, w=1.0))
+    x0 = torch.zeros(2, 3, dtype=torch.float64)
+    plant.reset(x0, t0=0.4)
+    x = plant.step(torch.zeros(2, 1, dtype=torch.float64), DT)
+    assert x[:, 0].tolist() == pytest.approx([math.sin(0.4 + DT) - math.sin(0.4)] * 2, abs=1e-7)
+    assert x[:, 1].tolist() == pytest.approx([math.cos(0.4) - math.cos(0.4 + DT)] * 2, abs=1e-7)
+
+
 def zero_policy(y, t):
     return torch.zeros(y.shape[0], 1, dtype=y.dtype)
 
