@@ -54,7 +54,8 @@ def experiment2_filter(solver: str = "daqp", fast: bool = False) -> SafetyFilter
     return SafetyFilter(system, cbfs, ctrl, solver=solver, fast=fast)
 
 
-def experiment3(fast: bool = False, learned: bool = False, members: int = 1) -> tuple[SafetyFilter, hocbf.System]:
+def experiment3(fast: bool = False, learned: bool = False, members: int = 1,
+                hidden: tuple[int, ...] = (200, 200)) -> tuple[SafetyFilter, hocbf.System]:
     """Experiment 3's filter (optionally with an untrained 2×200 MLP residual, or an ensemble of ``members``
     of them with a calibrated-looking margin) and the real system."""
     system = hocbf.make_system("unicycle")
@@ -66,7 +67,7 @@ def experiment3(fast: bool = False, learned: bool = False, members: int = 1) -> 
         from hocbf.learning.mlp import MLPResidual
 
         torch.manual_seed(0)
-        model = MLPResidual.for_hocbf(cbf, members=members)
+        model = MLPResidual.for_hocbf(cbf, members=members, hidden=hidden)
         with torch.no_grad():  # small outputs, as a trained remainder's (an untrained one drives chaos)
             if members == 1:
                 last = [m for m in model.modules() if isinstance(m, torch.nn.Linear)][-1]

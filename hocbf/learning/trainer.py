@@ -61,7 +61,8 @@ class TrainConfig:
     ``calib_rollouts > 0`` (default 20): that many fresh rollouts under the final filter, after the last round,
     calibrate it (20 scores reach the 95% quantile's coverage; runs from one filter are exchangeable, runs
     of earlier rounds' filters are not). ``ensemble = K > 1``
-    (default 5) trains ``K`` networks whose spread makes the margin locally adaptive (``κ·s(x)``, ``κ``
+    (default 5) trains ``K`` networks of ``hidden/√K`` widths each (`member_widths`: the budget of one
+    network of ``hidden``) whose spread makes the margin locally adaptive (``κ·s(x)``, ``κ``
     calibrated, or fixed by ``margin_kappa > 0``) and turns the remainder off where the data is thin
     (`hocbf.learning.ensemble`); ``ensemble = 1`` is one network with a constant margin. ``history = k > 0``: the
     residual also takes the last ``k`` measured states and inputs (`HistoryResidual`). Lightning:
@@ -294,13 +295,21 @@ def heldout_rmse(cbf: HOCBF, model: MLPResidual, rows: dict[str, Tensor]) -> dic
 def new_residual(cbf: HOCBF, config: TrainConfig, seed: int) -> MLPResidual:
     """A fresh `MLPResidual` for ``cbf`` (a `HistoryResidual` with ``config.history > 0``), initialized from
     ``seed`` (the global RNG is left alone)."""
-    settings = dict(orders=config.orders, hidden=config.hidden, activation=config.activation, dtype=config.dtype,
-                    members=config.ensemble)
+    settings = dict(orders=config.orders, hidden=member_widths(config.hidden, config.ensemble),
+                    activation=config.activation, dtype=config.dtype, members=config.ensemble)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         if config.history > 0:
             return HistoryResidual.for_hocbf(cbf, history=config.history, **settings)
         return MLPResidual.for_hocbf(cbf, **settings)
+
+
+def member_widths(hidden: Sequence[int], members: int) -> tuple[int, ...]:
+    """Each ensemble member's hidden widths: ``hidden / √K`` (at least 8), so that ``K`` members hold about the
+    parameters, and cost about the time, of the one network ``hidden`` describes (2×200 → 5 × 2×89)."""
+    if members == 1:
+        return tuple(hidden)
+    return tuple(max(8, round(w / math.sqrt(members))) for w in hidden)
 
 
 @torch.no_grad()

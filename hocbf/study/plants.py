@@ -21,8 +21,10 @@ def system_changes(cell: Cell) -> dict[str, float]:
 
 
 def train_changes(cell: Cell) -> dict[str, Any]:
-    """The cell's changes of ``[train]`` fields (``train.diff_method`` → ``diff_method``)."""
-    return {k[len(TRAIN_PREFIX):]: v for k, v in cell.params.items() if k.startswith(TRAIN_PREFIX)}
+    """The cell's changes of ``[train]`` fields (``train.diff_method`` → ``diff_method``); a whole number is an
+    ``int`` again (the sweep stores numbers as floats: ``train.seed = 1.0`` seeds as 1)."""
+    whole = lambda v: int(v) if isinstance(v, float) and v.is_integer() else v  # noqa: E731
+    return {k[len(TRAIN_PREFIX):]: whole(v) for k, v in cell.params.items() if k.startswith(TRAIN_PREFIX)}
 
 
 def plant_changes(cell: Cell) -> dict[str, Any]:
