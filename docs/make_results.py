@@ -34,7 +34,7 @@ import pandas as pd
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS, STUDIES = ROOT / "docs", ROOT / "studies"
-BLOCK = re.compile(r"(<!-- generated: (?P<key>[\w:.,=+-]+) -->\n)(?P<body>.*?)(<!-- /generated -->)", re.S)
+BLOCK = re.compile(r"(<!-- generated: (?P<key>[\w:.,=+/-]+) -->\n)(?P<body>.*?)(<!-- /generated -->)", re.S)
 IMAGE = re.compile(r"\]\(img/(?P<file>[^)\s]+\.png)\)")
 #: the pages whose blocks this file generates
 PAGES = ("results.md", "plants.md", "rl.md")

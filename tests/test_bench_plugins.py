@@ -12,8 +12,17 @@ import torch
 import hocbf
 from hocbf import BoxGoal, ConfigError, HOCBF, SafetyFilter, simulate
 
-torch.set_default_dtype(torch.float64)
 B = 64
+
+
+@pytest.fixture(autouse=True)
+def _float64():
+    """These tests build tensors in float64 without naming it; the default is restored after each (a module-level
+    set_default_dtype would leak into every later test of the session: SB3's float32 policies broke)."""
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    yield
+    torch.set_default_dtype(old)
 
 
 def states(n: int, scale: list[float], seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
