@@ -9,6 +9,7 @@ from torch import Tensor
 
 from hocbf import ConfigError, Controller, System
 
+from ._position import as_number
 from .go_to_goal import system_param
 
 
@@ -36,13 +37,13 @@ class CartPoleBalance(Controller):
                  poles: Sequence[float] = (-1.5, -2.0, -2.5, -3.0)) -> None:
         mc, mp, l, grav = (system_param("cart-pole-balance", system, p, "cart-pole")
                            for p in ("m_cart", "m_pole", "l", "gravity"))
-        poles = [float(p) for p in poles]
+        poles = [as_number("cart-pole-balance", "poles", p) for p in poles]
         if len(poles) != 4 or len(set(poles)) != 4 or not all(p < 0 for p in poles):
             raise ConfigError(f"cart-pole-balance poles must be 4 distinct negative numbers, got {poles!r}")
         A = np.array([[0, 0, 1, 0], [0, 0, 0, 1], [0, -mp * grav / mc, 0, 0], [0, (mc + mp) * grav / (l * mc), 0, 0]])
         B = np.array([[0.0], [0.0], [1 / mc], [-1 / (l * mc)]])
         self.gain = torch.as_tensor(place(A, B, poles), dtype=torch.float64)  # (1, 4)
-        self.goal = torch.as_tensor(float(goal), dtype=torch.float64)
+        self.goal = torch.as_tensor(as_number("cart-pole-balance", "goal", goal), dtype=torch.float64)
 
     def __call__(self, x: Tensor, t: Tensor) -> Tensor:
         """``(B, 1)``: the force on the cart."""

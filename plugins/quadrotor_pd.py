@@ -9,6 +9,7 @@ from torch import Tensor
 
 from hocbf import ConfigError, Controller, System
 
+from ._position import as_number
 from .go_to_goal import system_param
 
 
@@ -34,7 +35,9 @@ class QuadrotorPD(Controller):
         self.goal = torch.as_tensor(goal, dtype=torch.float64)
         if self.goal.shape != (2,):
             raise ConfigError(f"quadrotor-pd goal must be (x, z), got {goal!r}")
-        if not 0 < float(max_tilt) < math.pi / 2:
+        k_att, k_rate, max_tilt = (as_number("quadrotor-pd", n, v) for n, v in
+                                   (("k_att", k_att), ("k_rate", k_rate), ("max_tilt", max_tilt)))
+        if not 0 < max_tilt < math.pi / 2:
             raise ConfigError(f"quadrotor-pd max_tilt must be in (0, π/2) rad, got {max_tilt!r}")
         self.kp, self.kd = _gains("kp", kp), _gains("kd", kd)
         self.k_att, self.k_rate, self.max_tilt = (float(v) for v in (k_att, k_rate, max_tilt))

@@ -5,6 +5,7 @@ from torch import Tensor
 
 from hocbf import ConfigError, Controller, System
 
+from ._position import as_number
 from .go_to_goal import system_param
 
 
@@ -18,7 +19,8 @@ class SpeedTracking(Controller):
     def __init__(self, system: System, v_des: float = 22.0, k: float = 0.5, speed: int = 0) -> None:
         self.mass, self.f0, self.f1, self.f2 = (system_param("speed-tracking", system, p, "adaptive cruise")
                                                 for p in ("mass", "f0", "f1", "f2"))
-        if not float(k) > 0:
+        v_des, k = as_number("speed-tracking", "v_des", v_des), as_number("speed-tracking", "k", k)
+        if not k > 0:
             raise ConfigError(f"speed-tracking k must be > 0 (1/s), got {k!r}")
         self.v_des, self.k, self.speed = float(v_des), float(k), int(speed)
 

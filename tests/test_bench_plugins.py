@@ -260,3 +260,12 @@ def test_adaptive_cruise_oracle_keeps_the_headway():
     torch.testing.assert_close(oracle.x[:, -1, 0], torch.full((3,), 13.89), atol=0.01, rtol=0)
     nominal = rollout(acc, heavy, bars, ctrl, x0, [1.0], 0.1, 300)
     assert nominal.min_h.min() < -0.1  # a heavier car brakes later than its model
+
+
+@pytest.mark.parametrize("name, system, bad", [
+    ("quadrotor-pd", "planar-quadrotor", {"max_tilt": "big"}), ("speed-tracking", "adaptive-cruise", {"k": "x"}),
+    ("cart-pole-balance", "cart-pole", {"goal": "x"}), ("cart-pole-balance", "cart-pole", {"poles": ["a", 1, 2, 3]})])
+def test_a_controller_argument_that_is_no_number_is_a_named_error(name, system, bad):
+    key = next(iter(bad))
+    with pytest.raises(ConfigError, match=f"{name} {key} must be a number"):
+        hocbf.make_controller(name, system=hocbf.make_system(system), **bad)
