@@ -193,9 +193,9 @@ def margin_calibration(cbf: HOCBF, residual: ResidualModel | None, rows: dict[st
     errors = constraint_errors(cbf, residual, pick["x"], pick["t"], pick["u"], pick["h"], pick["targets"], u_lower,
                                None if past is None else past[idx])
     ensemble = spread_of(residual)
-    if ensemble is not None:  # locally adaptive: |error| / s(x)
-        scale = effective_spread(ensemble, pick["x"], pick["t"], None if past is None else past[idx])
-        errors = errors / scale
+    scale = None if ensemble is None else effective_spread(ensemble, rows["x"], rows["t"], past)  # every row's
+    if scale is not None:  # locally adaptive: |error| / s(x)
+        errors = errors / scale[idx]
     if not bool(torch.isfinite(errors).all()):
         bad = int(torch.nonzero(~torch.isfinite(errors))[0])
         raise ConfigError(f"conformal margin of {cbf.barrier.name}: the constraint error of held-out row {bad} is "
@@ -216,7 +216,7 @@ def margin_calibration(cbf: HOCBF, residual: ResidualModel | None, rows: dict[st
     if ensemble is None:
         exceeded = float((every > eps).double().mean())
         return Calibration(eps, int(errors.numel()), int(k), scope, float(quantile), rank, achieved, exceeded, n)
-    margins = eps * effective_spread(ensemble, rows["x"], rows["t"], past)  # κ·s(x) per held-out row
+    margins = eps * scale  # κ·s(x) per held-out row
     exceeded = float((every > margins).double().mean())
     typical = float(margins[idx].median())  # the margin's size near the boundary, for tables
     return Calibration(typical, int(errors.numel()), int(k), scope, float(quantile), rank, achieved, exceeded, n,

@@ -153,7 +153,7 @@ class MLPResidual(ResidualModel):
         self.out_scale.copy_(scale)
         u_rms = u.to(torch.float64).pow(2).mean(0).sqrt()
         self.sigma_scale.copy_(scale[-1] / torch.where(u_rms > 1e-8, u_rms, torch.ones_like(u_rms)))
-        if self.members > 1 and not getattr(self, "box_known", False) and len(u):
+        if self.members > 1 and not self.box_known and len(u):
             self.u_bound.copy_(u.to(torch.float64).abs().max(0).values)  # no input box: the data's largest |u_i|
 
     def _members(self, x: Tensor, t: Tensor, history: Tensor | None = None) -> tuple[Tensor, Tensor]:
@@ -176,12 +176,15 @@ class MLPResidual(ResidualModel):
         d, sigma = self._members(x, t, history)
         return self._padded(d), sigma
 
+    def spread_of(self, d: Tensor, sigma: Tensor) -> Tensor:
+        """The spread ``s`` (with its floor) of the members' ``d: (K, B, d)``, ``sigma: (K, B, m)``: ``(B,)``."""
+        return spread(d, sigma, self.chain_weights, self.u_bound) + self.spread_floor.to(d.dtype)
+
     def uncertainty(self, x: Tensor, t: Tensor, history: Tensor | None = None) -> Tensor:
         """The ensemble's spread ``s(x)`` (with its floor): ``(B,)``; zeros for one network."""
         if self.members == 1:
             return x.new_zeros(x.shape[0])
-        d, sigma = self._members(x, t, history)
-        return spread(d, sigma, self.chain_weights, self.u_bound) + self.spread_floor.to(x.dtype)
+        return self.spread_of(*self._members(x, t, history))
 
     def trust(self, s: Tensor) -> Tensor:
         """``λ(x)`` from the spread ``s: (B,)``: 1 inside the data, fading to 0 off it (`trust_weight`)."""
@@ -194,7 +197,7 @@ class MLPResidual(ResidualModel):
         if self.members == 1:
             d, sigma = d[0], sigma[0]
         else:  # the mean, faded off the data; the margin from the spread
-            s = spread(d, sigma, self.chain_weights, self.u_bound) + self.spread_floor.to(x.dtype)
+            s = self.spread_of(d, sigma)
             lam = self.trust(s)
             d, sigma = lam[:, None] * d.mean(0), lam[:, None] * sigma.mean(0)
             if self.use_margin and float(self.kappa) > 0.0:

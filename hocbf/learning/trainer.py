@@ -31,7 +31,7 @@ from hocbf.simulate import simulate
 from hocbf.system import System
 
 from .buffer import ReplayBuffer
-from .ensemble import FLOOR, TRUST_FACTOR, TRUST_QUANTILE, check_members, spread
+from .ensemble import FLOOR, TRUST_FACTOR, TRUST_QUANTILE, check_members
 from .exploration import ExplorationNoise, input_scale
 from .margin import POLICIES, SCOPES, margin_calibration
 from .history import HistoryResidual
@@ -318,8 +318,8 @@ def set_trust_level(model: MLPResidual, rows: dict[str, Tensor]) -> None:
     median spread, the level `TRUST_FACTOR` × their `TRUST_QUANTILE` quantile (one network has neither)."""
     if model.members == 1 or len(rows["x"]) == 0:
         return
-    d, sigma = model._members(rows["x"], rows["t"], rows.get("history"))
-    raw = spread(d, sigma, model.chain_weights, model.u_bound)
+    model.spread_floor.fill_(0.0)
+    raw = model.uncertainty(rows["x"], rows["t"], rows.get("history"))
     model.spread_floor.fill_(FLOOR * float(raw.median()) + 1e-12 * float(model.out_scale.abs().max()))
     model.trust_level.fill_(TRUST_FACTOR * float(torch.quantile(raw + model.spread_floor, TRUST_QUANTILE)))
 

@@ -57,9 +57,9 @@ def model_checks(cbf: Any, model: Any, rows: Mapping[str, Tensor]) -> dict[str, 
     gain = cbf.jet(x, t).gain.to(x.dtype)  # the nominal L_g ĥ^(r−1): (N, m)
     ensemble = int(getattr(model, "members", 1)) > 1
     if ensemble:
-        s = model.uncertainty(x, t, past)
+        d, sigma = model._members(x, t, past)  # (K, N, ·), (K, N, m)
+        s = model.spread_of(d, sigma)
         out = float((s > model.trust_level).double().mean())
-        _, sigma = model._members(x, t, past)  # (K, N, m)
         lam = model.trust(s)[:, None]
         learned = gain + lam * sigma.mean(0)
         unsure = (gain + sigma).sign().ne((gain + sigma.mean(0)).sign()).any(0)  # members disagree on the sign
