@@ -54,3 +54,7 @@ class UserCodeError(ConfigError):
 
 class CastWarning(UserWarning):
     """A user function returned another dtype or device than the states'; hocbf casts it, and says what to change."""
+
+
+class FastPathWarning(UserWarning):
+    """The fast path could not be used for a filter (or a rollout) and the autodiff one runs instead."""

@@ -15,7 +15,7 @@ class PluginConflictWarning(UserWarning):
 
 
 #: every plugin group, each read from the entry point group ``hocbf.<group>`` (``accelerators``: the factories of
-#: `SafetyFilter(fast=...)`, `hocbf.compiled`)
+#: `SafetyFilter(fast=...)`, `hocbf.accelerator`)
 GROUPS = ("systems", "barriers", "controllers", "solvers", "class_k", "residuals", "plants", "accelerators")
 
 

@@ -11,7 +11,7 @@ import torch
 from torch import Tensor
 
 from .chain import HOCBF
-from .compiled import DEFAULT_ACCELERATOR, CompiledStep, FusedRollout
+from .accelerator import DEFAULT_ACCELERATOR, CompiledStep, FusedRollout
 from .controller import Controller, as_controller
 from .errors import ConfigError, ShapeError
 from .params import RunTimeParams
@@ -127,7 +127,7 @@ class SafetyFilter:
         RunTimeParams.of(self).set({**(values or {}), **named})
         return self
 
-    # the compiled step (through the `hocbf.compiled` seam) -------------------------------------
+    # the compiled step (through the `hocbf.accelerator` seam) -------------------------------------
     def compiled(self) -> CompiledStep | None:
         """The accelerator's compiled step of this filter (made on first call, kept after);
         ``None`` with ``fast=False`` or, under ``"auto"``, when no accelerator is registered."""

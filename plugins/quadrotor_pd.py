@@ -10,7 +10,7 @@ from torch import Tensor
 from hocbf import ConfigError, Controller, System
 
 from ._position import as_number
-from .go_to_goal import system_param
+from .goal_controllers import system_param
 
 
 class QuadrotorPD(Controller):

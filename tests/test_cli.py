@@ -22,7 +22,7 @@ def test_plugins_lists_builtins_with_origins(capsys):
     lines = {line.split()[0]: line for line in out.splitlines() if line.startswith("  ") and line.split()}
     for name, where in [("unicycle", "hocbf_plugins.unicycle:Unicycle"), ("circle", "hocbf_plugins.circle:Circle"),
                         ("moving-circle", "hocbf_plugins.moving_circle:MovingCircle"),
-                        ("go-to-goal", "hocbf_plugins.go_to_goal:GoToGoal"),
+                        ("go-to-goal", "hocbf_plugins.goal_controllers:GoToGoal"),
                         ("closed-form", "hocbf_plugins.closed_form:ClosedFormQP"), ("linear", "hocbf.class_k:Linear")]:
         assert name in lines and where in lines[name] and "hocbf 0.1.0" in lines[name]
 

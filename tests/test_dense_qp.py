@@ -164,11 +164,11 @@ def test_least_violation_brakes_fully_on_cruise_control_in_newtons():
 
 
 def _fused_lib():
-    """The fused closed forms of `hocbf.fastpath.qp` compiled with a batched wrapper."""
+    """The fused closed forms of `hocbf.fastpath.closed_form` compiled with a batched wrapper."""
     import ctypes
 
-    from hocbf.fastpath import qp as fused
-    from hocbf.fastpath.scalar import C_PRELUDE
+    from hocbf.fastpath import closed_form as fused
+    from hocbf.fastpath.program import C_PRELUDE
     wrap = r"""
 void row_batch(int64_t B, int m, const double* k, const double* a, const double* b, const double* lb,
                const double* ub, double rho, double* u, double* slack, double* status) {

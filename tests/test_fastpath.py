@@ -332,7 +332,7 @@ def many_ops(x, t):
 
 def test_tracer_matches_torch_on_many_ops():
     traced = trace(many_ops, {"x": 3, "t": 0}, ["y"])
-    from hocbf.fastpath.scalar import PY_NAMESPACE, emit_body
+    from hocbf.fastpath.program import PY_NAMESPACE, emit_body
 
     lines, exprs = emit_body(traced.program, traced.outputs["y"], "py", lambda name, j: f"{name}{j}")
     ns = dict(PY_NAMESPACE)

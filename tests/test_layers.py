@@ -7,7 +7,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1] / "hocbf"
 #: the facade re-exports everything (the fast path too), so it may import anything
 FACADE = "hocbf"
-#: the generated-code layer: above the core, which reaches it only through hocbf.compiled
+#: the generated-code layer: above the core, which reaches it only through hocbf.accelerator
 FAST_PATH = "hocbf.fastpath"
 
 
@@ -115,7 +115,7 @@ def test_the_core_never_imports_the_fast_path() -> None:
 
 
 def test_the_fast_path_is_the_registrys_accelerator() -> None:
-    from hocbf.compiled import DEFAULT_ACCELERATOR
+    from hocbf.accelerator import DEFAULT_ACCELERATOR
     from hocbf.fastpath import accelerate
     from hocbf.registry import lookup
 

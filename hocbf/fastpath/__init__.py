@@ -1,7 +1,7 @@
 """The fast path: a filter step (and a rollout step) traced once and run as generated code.
 
 A layer above the core: ``SafetyFilter(fast="auto")`` (the default) reaches it only through the
-`hocbf.compiled` seam; `accelerate` is the ``"fast"`` plugin of the registry's ``accelerators`` group
+`hocbf.accelerator` seam; `accelerate` is the ``"fast"`` plugin of the registry's ``accelerators`` group
 (the entry point ``hocbf.accelerators`` in ``pyproject.toml``).
 The passes, one file each (see ``docs/fastpath.md``): `trace` (aten graph) → `interpret` and the
 `rules_*` tables (scalar `Program`, `scalar`) → `codegen` (C or Python kernel; `network`: a learned
@@ -11,9 +11,9 @@ filter) and `rollout` (fused RK4).
 from __future__ import annotations
 
 from .cbuild import BuildError, cache_dir, compiler
-from .fallback import FastPathWarning
+from ..errors import FastPathWarning
 from .filter import FastFilter, accelerate, compile_filter
-from .scalar import TraceError
+from .program import TraceError
 from .threads import get_threads, set_threads
 
 __all__ = ["BuildError", "FastFilter", "FastPathWarning", "TraceError", "accelerate", "cache_dir",

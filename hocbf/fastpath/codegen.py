@@ -13,9 +13,9 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-from . import dense_qp, network, qp, threads
+from . import closed_form, dense_qp, network, threads
 from .cbuild import build
-from .scalar import C_PRELUDE, PY_NAMESPACE, emit_body
+from .program import C_PRELUDE, PY_NAMESPACE, emit_body
 from .trace import Traced
 
 
@@ -154,7 +154,7 @@ def c_source(spec: StepSpec, step: Traced, rk4: Traced | None = None) -> str:
     loop = [f"    #pragma omp parallel for schedule(static) num_threads(hocbf_threads) "
             f"if(hocbf_threads > 1 && B >= {least} * hocbf_threads) reduction(min:bad) reduction(+:infeasible)", *loop]
     return "\n".join([
-        C_PRELUDE, qp.C_SOURCE, *([dense_qp.DENSE_QP_C] if spec.qp == "dense" else []), *head, THREADS_C,
+        C_PRELUDE, closed_form.C_SOURCE, *([dense_qp.DENSE_QP_C] if spec.qp == "dense" else []), *head, THREADS_C,
         f"int64_t hocbf_step(int64_t B, {params}, double* restrict out) {{",
         f"    static const double LB[{m}] = {{{', '.join(map(_c_float, lb))}}};",
         f"    static const double UB[{m}] = {{{', '.join(map(_c_float, ub))}}};",
@@ -240,9 +240,9 @@ def py_kernel(spec: StepSpec, step: Traced) -> Callable[..., tuple[list[float], 
         flat = kernel(*inputs)
         u_nom, A, b, h = (list(flat[cuts[i]:cuts[i + 1]]) for i in range(4))
         if spec.qp == "row":
-            u, status, slack = qp.solve_row(u_nom, A, b[0], lb, ub, spec.rho)
+            u, status, slack = closed_form.solve_row(u_nom, A, b[0], lb, ub, spec.rho)
         elif spec.qp == "scalar":
-            u, status, slack = qp.solve_scalar(u_nom[0], A, b, lb[0], ub[0], spec.rho)
+            u, status, slack = closed_form.solve_scalar(u_nom[0], A, b, lb[0], ub[0], spec.rho)
         else:
             return u_nom, A, b, h
         return u_nom, A, b, h, u, [status], slack

@@ -5,7 +5,7 @@ remainders added, the closed-form QP) is traced once at one state (`plan.build_k
 as a C loop over states (or as Python float code for one state when no C compiler is found).
 Results equal the autodiff filter's to rounding (`validate`); anything the fast path cannot
 trace falls back to it, with a `FastPathWarning` that says why. `FastFilter` implements the
-`hocbf.compiled.CompiledStep` seam through which `SafetyFilter` calls it.
+`hocbf.accelerator.CompiledStep` seam through which `SafetyFilter` calls it.
 """
 from __future__ import annotations
 
@@ -25,12 +25,12 @@ from ..solver_choice import chosen_by_auto
 from ..system import System
 from . import threads
 from .cbuild import BuildError, compiler
-from .fallback import FastPathWarning
+from ..errors import FastPathWarning
 from .network import versions
 from .plan import EXACT_SOLVERS, Backend, Kernel, QPMode, baked_values, build_kernel, fused_qp
 from .result import FusedResult, raise_if_infeasible
 from .rollout import FusedStep, fused_step
-from .scalar import TraceError
+from .program import TraceError
 from .validate import disagreement
 
 if TYPE_CHECKING:
@@ -353,7 +353,7 @@ def compile_filter(filt: SafetyFilter, qp: QPMode = "auto", backend: Backend = "
 
 
 def accelerate(source: SafetyFilter, strict: bool) -> FastFilter:
-    """The ``"fast"`` accelerator of `hocbf.compiled`: ``source``'s fast path, traced on its first call.
+    """The ``"fast"`` accelerator of `hocbf.accelerator`: ``source``'s fast path, traced on its first call.
 
     ``fast="auto"`` (``strict`` false) fuses the QP only where the filter's backend is exact
     (`plan.EXACT_SOLVERS`), so the generated code equals autodiff to 1e-9, or where

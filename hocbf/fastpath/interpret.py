@@ -17,7 +17,7 @@ from torch import fx
 
 from . import rules_math, rules_reduce, rules_shape  # noqa: F401 - they fill HANDLERS
 from .rules import HANDLERS, Handler, _constant, _obj, _prog, _ufunc
-from .scalar import Program, TraceError, recording
+from .program import Program, TraceError, recording
 
 # the graph ------------------------------------------------------------------------------------
 

@@ -15,9 +15,9 @@ from ..chain import sample_states
 from ..errors import ConfigError, ShapeError
 from ..params import RunTimeParams
 from . import dense_qp, network
-from . import qp as fused
+from . import closed_form as fused
 from .codegen import CFunction, StepSpec, c_kernel, py_kernel
-from .scalar import TraceError
+from .program import TraceError
 from .step import exact_arity, step_function
 from .trace import Traced, trace
 

@@ -26,9 +26,9 @@ from ..plant.rollout import Recorder, Trajectory, barrier_values
 from ..system import System
 from .cbuild import BuildError
 from .codegen import Layout, StepSpec, c_kernel
-from .fallback import FastPathWarning
+from ..errors import FastPathWarning
 from .result import raise_if_infeasible
-from .scalar import TraceError
+from .program import TraceError
 from .trace import trace
 
 if TYPE_CHECKING:
@@ -58,7 +58,7 @@ class FusedStep:
     def simulate(self, x0: Tensor, steps: int, t0: float, barriers: Sequence[Barrier],
                  goal: Callable[[Tensor], Tensor] | None, stop_on_goal: bool, tol: float,
                  check_start: bool) -> Trajectory:
-        """`hocbf.simulate` of this step's filter on its system (the `hocbf.compiled.FusedRollout` seam)."""
+        """`hocbf.simulate` of this step's filter on its system (the `hocbf.accelerator.FusedRollout` seam)."""
         return simulate_fused(self, self.system, x0, self.dt, steps, t0, barriers, goal, stop_on_goal, tol,
                               check_start)
 

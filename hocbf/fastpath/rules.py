@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from .scalar import Program, TraceError, Var
+from .program import Program, TraceError, Var
 
 Handler = Callable[..., Any]
 HANDLERS: dict[str, Handler] = {}

@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 
 from .rules import HANDLERS, _add, _dim, _emit, _mul, _NoIndices, _obj, _register, _slicer, _ufunc, arr
-from .scalar import TraceError
+from .program import TraceError
 
 # reductions and linear algebra ----------------------------------------------------------------
 

@@ -6,7 +6,7 @@ from typing import Any
 import numpy as np
 
 from .rules import _dim, _full, _obj, _register, _slicer, arr
-from .scalar import TraceError
+from .program import TraceError
 
 # shape ----------------------------------------------------------------------------------------
 

@@ -17,7 +17,7 @@ from torch._decomp import decomposition_table
 from torch.fx.experimental.proxy_tensor import make_fx
 
 from .interpret import UnsupportedOp, run_graph
-from .scalar import Program, Scalar, TraceError
+from .program import Program, Scalar, TraceError
 
 #: how many times an unsupported op may be replaced by its decomposition and the trace redone
 MAX_RETRACES = 8

@@ -12,7 +12,7 @@ from ..system import System
 
 if TYPE_CHECKING:
     from ..barrier import Barrier
-    from ..compiled import FusedRollout
+    from ..accelerator import FusedRollout
 
 
 class Plant(ABC):

@@ -13,7 +13,7 @@ from .base import Plant
 
 if TYPE_CHECKING:
     from ..barrier import Barrier
-    from ..compiled import FusedRollout
+    from ..accelerator import FusedRollout
 
 
 def rk4_step(system: System, x: Tensor, t: Tensor, u: Tensor, dt: float) -> Tensor:

@@ -1,7 +1,7 @@
 """Study files (TOML): load, validate against `hocbf.study.schema`, and resolve into a `StudyConfig`.
 
 Every unknown key, wrong type or bad value is a `ConfigError` naming the file, the line and the key path
-the user wrote (`hocbf.study.tables`). The tables are declared in `hocbf.study.schema` (docs/studies.md lists
+the user wrote (`hocbf.study.config_errors`). The tables are declared in `hocbf.study.schema` (docs/studies.md lists
 them); what needs a plugin (the system's parameters) is checked here once ``[study] imports`` are imported.
 """
 from __future__ import annotations
@@ -26,7 +26,7 @@ from ..errors import ConfigError
 from .annotations import annotation_name, field_types, fits
 from .schema import (BarrierSpec, EvaluationSpec, ExecutorSpec, GoalSpec, IntegrationSpec, PlantSpec, PlotSpec,
                      PluginSpec, SamplerSpec, SolverSpec, StudyFile, SweepSpec, SystemSpec)
-from .tables import config_error, located
+from .config_errors import config_error, located
 
 __all__ = ["BarrierSpec", "Cell", "EvaluationSpec", "ExecutorSpec", "GoalSpec", "IntegrationSpec", "PlotSpec",
            "PluginSpec", "SamplerSpec", "Scenario", "SolverSpec", "StudyConfig", "SystemSpec", "apply_quick",

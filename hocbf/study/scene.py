@@ -22,7 +22,7 @@ from .config import PLUGIN_HINT, Cell, StudyConfig, import_modules
 from .plants import build_plant, system_changes
 from .sampler import Sampler, make_sampler
 from .schema import BarrierSpec
-from .tables import at
+from .config_errors import at
 
 
 @dataclass

@@ -1,6 +1,6 @@
 """The study file, declared once: one pydantic model per TOML table, with types, defaults and checks.
 
-Error messages (`hocbf.study.tables`), ``hocbf schema`` (the JSON Schema, for taplo / Even Better TOML) and the
+Error messages (`hocbf.study.config_errors`), ``hocbf schema`` (the JSON Schema, for taplo / Even Better TOML) and the
 reference table of ``docs/studies.md`` (`reference_markdown`) are all generated from these models. Checks that
 need a plugin (a system's parameters, its ``state_dim``) run later, in `hocbf.study.config` and
 `hocbf.study.scene`. A validator that blames one key of its table starts its message with ``@key: ``.
