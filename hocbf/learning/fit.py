@@ -167,10 +167,11 @@ def log_buffer(log: Log, cbfs: Sequence[HOCBF], config: TrainConfig, segments: i
     Runs are differentiated in groups of lengths within a factor 2 (memory: at most twice the log's rows),
     and the rows kept in log order (by run, then step). ``diff_window = "auto"`` chooses one half-width per
     barrier on the group of the longest runs (the noise level estimated from the log); it is appended to
-    ``windows`` when given."""
-    buffer = ReplayBuffer(config.capacity, config.seed)
+    ``windows`` when given. The buffer is sized from the log: every row of every barrier is kept, whatever
+    ``config.capacity`` (which bounds simulated training's ring, not a log already in memory)."""
     first, lengths = run_bounds(log.run)
     groups = np.ceil(np.log2(np.maximum(lengths, 1))).astype(np.int64)
+    rows: list[tuple[Any, ...]] = []
     for i, cbf in enumerate(cbfs):
         diff = config.differentiator()
         parts = []
@@ -195,7 +196,11 @@ def log_buffer(log: Log, cbfs: Sequence[HOCBF], config: TrainConfig, segments: i
         if config.history > 0:  # the run's last states and inputs; before its first row: at rest
             past = history_rows(log.x[None], log.u[None], np.zeros_like(where), where, config.history,
                                 first[targets.state])
-        buffer.add(log.x[where], log.t[where], targets.u, targets.derivs, targets.h, i, group, targets.u_lower, past)
+        rows.append((log.x[where], log.t[where], targets.u, targets.derivs, targets.h, i, group, targets.u_lower,
+                     past))
+    buffer = ReplayBuffer(sum(len(r[0]) for r in rows), config.seed)
+    for r in rows:
+        buffer.add(*r)
     return buffer
 
 
@@ -283,7 +288,7 @@ def fit_log(log: str | os.PathLike | pd.DataFrame, system: System | SafetyFilter
         k = min(len(ids) - 1, max(1, math.ceil(config.calib_fraction * len(ids))))
         calib = np.sort(np.random.default_rng(config.seed).permutation(ids)[:k])
         train_ids = np.setdiff1d(ids, calib)
-        fitted = TrainConfig(**{**config.to_dict(), "epochs": passes})
+        fitted = TrainConfig(**{**config.model_dump(), "epochs": passes})  # checked: epochs may be the caller's
         models = []
         for i, cbf in enumerate(cbfs):
             model = new_residual(cbf, config, config.seed + 1000 * (i + 1))
@@ -295,7 +300,7 @@ def fit_log(log: str | os.PathLike | pd.DataFrame, system: System | SafetyFilter
         checks = [model_checks(cbf, m, buffer.rows(i, calib)) for i, (cbf, m) in enumerate(zip(cbfs, models))]
     warn(f"fit_log of {Path(str(log)).name if not hasattr(log, 'columns') else 'a table'}",
          [f for cbf, c in zip(cbfs, checks) for f in model_findings(c, cbf.barrier.name)])
-    extra = {"source": "fit_log", "rows": len(buffer), "rmse": rmse, "margins": margins, "config": config.to_dict(),
-             "diff_windows": windows, "trust": checks,
+    extra = {"source": "fit_log", "rows": len(buffer), "rmse": rmse, "margins": margins,
+             "config": config.model_dump(mode="json"), "diff_windows": windows, "trust": checks,
              "epochs": passes}
     return save_residuals(out, models, extra)

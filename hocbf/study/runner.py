@@ -321,6 +321,7 @@ class Study:
             raise ConfigError(f"--out {out!r} is empty: give a folder, or leave --out out for "
                               f"{self.default_out()}")
         out = Path(out) if out is not None else self.default_out()
+        folder.claim(out, self.config.name, resume, overwrite)  # refused: before anything is written there
         results.prepare_folder(out)
         cost = results.RunCost()
         with folder.locked(out), graceful_stop() as stop:
