@@ -13,6 +13,7 @@ import importlib
 import importlib.util
 import itertools
 import json
+import re
 import sys
 import tomllib
 from collections.abc import Mapping, Sequence
@@ -214,6 +215,29 @@ def import_modules(names: Sequence[str], folder: str | Path | None, source: str 
             raise ConfigError(f"{source}: {key}: importing {name!r} failed: {type(exc).__name__}: {exc}") from exc
 
 
+#: a module name of ``[study] imports`` (``my_plugins``, ``pkg.mod``)
+MODULE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*(\.[A-Za-z_][A-Za-z0-9_]*)*$")
+#: a file of ``[study] imports``, relative to the study's folder (``my_plugins.py``, ``sub/mod.py``)
+MODULE_FILE = re.compile(r"^([A-Za-z0-9_][A-Za-z0-9_.-]*/)*[A-Za-z_][A-Za-z0-9_]*\.py$")
+
+
+def check_imports(names: Sequence[str], folder: str | Path | None, source: str, text: str | None = None) -> None:
+    """Refuse a ``[study] imports`` entry that is neither a module name nor a file inside the study's folder
+    (``../x.py``, ``/abs/x.py``, a link that leads out): a study runs only code that sits beside it."""
+    root = Path(folder or ".").resolve()
+    for i, name in enumerate(names):
+        plain = MODULE.fullmatch(name) or (MODULE_FILE.fullmatch(name) and ".." not in name.split("/"))
+        file = _file(name, folder) if plain else None
+        if plain and (not file.is_file() or file.resolve().is_relative_to(root)):
+            continue
+        where = "leads out of" if plain else "is not a module name or a file inside"
+        raise located(source, text, ["study", "imports", i],
+                      f"{name!r} {where} the study's folder {root}: imports are module names (my_plugins, "
+                      "pkg.mod) or files beside the study (my_plugins.py, sub/mod.py); '../', absolute paths and "
+                      "links out are refused, since they would run any file on disk (copy it next to the study, "
+                      "or pass it yourself with --import)")
+
+
 def _file(name: str, folder: str | Path | None) -> Path:
     """Where module ``name`` would be as a file in ``folder`` (``my_plugins`` → ``folder/my_plugins.py``)."""
     return Path(folder or ".") / (name if name.endswith(".py") else f"{name.replace('.', '/')}.py")
@@ -229,6 +253,7 @@ def _parse(raw: dict[str, Any], source: str, text: str | None, note: str, import
     file = validate(raw, source, text, note)
     if not quick and file.quick is not None:  # check [quick]'s tables now, not only under --quick
         validate(apply_quick(raw, source, text), source, text, " (with its --quick overrides)")
+    check_imports(file.study.imports, folder, source, text)
     found = [*_resolve(imports, Path.cwd()), *_resolve(file.study.imports, folder)]
     import_modules(imports, Path.cwd(), source, "--import")
     import_modules(file.study.imports, folder, source)
