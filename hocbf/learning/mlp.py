@@ -20,6 +20,17 @@ ACTIVATIONS = {"tanh": nn.Tanh, "relu": nn.ReLU, "softplus": nn.Softplus, "silu"
 DTYPES = {"float32": torch.float32, "float64": torch.float64}
 
 
+def entering(gain: Tensor, reach: Tensor, rtol: float = 1e-9) -> Tensor:
+    """Which inputs enter the nominal top row: ``(m,)`` bool from ``gain: (N, m)`` on the data and each input's
+    ``reach: (m,)`` (its box or largest |u_i|). An input whose effect ``max|gain_i|·reach_i`` is below ``rtol`` of
+    the largest is structurally absent (a torque in a thrust-only row): its ``Σ_i`` cannot be identified from
+    closed-loop data, where ``u_i`` follows the state, and is held at 0 (docs/learning.md)."""
+    effect = gain.abs().amax(0) * torch.where(reach > 0, reach, torch.ones_like(reach))
+    if float(effect.max()) == 0.0:
+        return torch.ones_like(effect, dtype=torch.bool)
+    return effect > rtol * effect.max()
+
+
 def hocbf_meta(cbf: HOCBF) -> dict[str, Any]:
     """The facts a checkpoint keeps about the HOCBF a residual was made for (system, barrier, chain)."""
     return {"system": cbf.system.name, "params": cbf.system.params, "state_dim": cbf.system.state_dim,
@@ -137,10 +148,11 @@ class MLPResidual(ResidualModel):
 
     @torch.no_grad()
     def set_standardization(self, x: Tensor, t: Tensor, u: Tensor, residual: Tensor,
-                            history: Tensor | None = None) -> None:
+                            history: Tensor | None = None, gain: Tensor | None = None) -> None:
         """Input and output scales from data: ``x: (N, n)``, ``t: (N,)``, ``u: (N, m)``,
         ``residual: (N, r)`` = measured minus nominal ``h^(1..r)`` (the top one at ``u``), ``history``
-        the rows' past states and inputs (`hocbf.learning.history.HistoryResidual`)."""
+        the rows' past states and inputs (`hocbf.learning.history.HistoryResidual`), ``gain: (N, m)`` the
+        nominal ``L_g ĥ^(r−1)`` on them: ``Σ_i`` is kept at 0 for an input that never enters it (`entering`)."""
         z = self.featurize(x, t, history).to(torch.float64)
         std = z.std(0) if len(z) > 1 else torch.ones(z.shape[1], dtype=torch.float64)
         self.in_mean.copy_(z.mean(0))
@@ -155,6 +167,9 @@ class MLPResidual(ResidualModel):
         self.sigma_scale.copy_(scale[-1] / torch.where(u_rms > 1e-8, u_rms, torch.ones_like(u_rms)))
         if self.members > 1 and not self.box_known and len(u):
             self.u_bound.copy_(u.to(torch.float64).abs().max(0).values)  # no input box: the data's largest |u_i|
+        if gain is not None and len(gain):
+            reach = self.u_bound if self.box_known else u.to(torch.float64).abs().max(0).values
+            self.sigma_scale.mul_(entering(gain.to(torch.float64), reach).to(self.sigma_scale))
 
     def _members(self, x: Tensor, t: Tensor, history: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Each network's ``Δ`` of the corrected orders ``(K, B, d)`` and ``Σ (K, B, m)`` (``K = 1`` for one)."""

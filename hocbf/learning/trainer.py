@@ -269,7 +269,7 @@ def fit_residual(model: MLPResidual, cbf: HOCBF, rows: dict[str, Tensor], config
 
     data, residual = residual_targets(cbf, rows)
     if standardize:
-        model.set_standardization(data["x"], data["t"], data["u"], residual, data.get("history"))
+        model.set_standardization(data["x"], data["t"], data["u"], residual, data.get("history"), data["gain"])
     dm = ReplayDataModule(data, batch_size=config.batch_size, val_fraction=0.0, seed=seed)
     learner = ResidualLearner(model, lr=config.lr, weight_decay=config.weight_decay, min_lr_ratio=config.min_lr_ratio)
     batches = math.ceil(len(data["x"]) / config.batch_size)
