@@ -16,7 +16,7 @@ import torch
 from torch import fx
 
 from . import rules_math, rules_reduce, rules_shape  # noqa: F401 - they fill HANDLERS
-from .rules import HANDLERS, Handler, _constant, _obj, _prog, _ufunc
+from .rules import HANDLERS, Handler, _constant, _obj, _prog, _ufunc, current_node
 from .program import Program, TraceError, recording
 
 # the graph ------------------------------------------------------------------------------------
@@ -93,7 +93,11 @@ def _run_node(gm: fx.GraphModule, node: fx.Node, env: dict[fx.Node, Any]) -> Non
         kwargs = {k: v for k, v in kwargs.items()
                   if k not in ("dtype", "layout", "device", "pin_memory", "memory_format", "non_blocking",
                                "requires_grad")}
-        value = _handler(node.target)(*args, **kwargs)
+        current_node.append(node)
+        try:
+            value = _handler(node.target)(*args, **kwargs)
+        finally:
+            current_node.pop()
         _check(node, value)
         env[node] = _cast(node, value)
     else:

@@ -110,14 +110,16 @@ def build_kernel(source: SafetyFilter, stamp: tuple, qp_mode: QPMode, backend: B
     spec = make_spec(source, qp_mode, backend)
     params = RunTimeParams.of(source)
     step = None
-    for symbolic in ((True, False) if params else (False,)):
+    # run-time parameters as inputs, else as constants; last, f, g and h functionalized (in-place code)
+    attempts = ([(True, False)] if params else []) + [(False, False), (False, True)]
+    for i, (symbolic, functional) in enumerate(attempts):
         inputs = dict(spec.inputs, **({"p": params.size} if symbolic else {}))
         try:
-            step, spec.inputs = _trace_step(source, inputs, params if symbolic else None, given)
+            step, spec.inputs = _trace_step(source, inputs, params if symbolic else None, given, functional)
             break
-        except TraceError:
-            if not symbolic:
-                raise
+        except TraceError as exc:
+            if i == len(attempts) - 1:
+                raise exc from None
     m = spec.m
     if step.shapes["u_nom"] != (m,):
         raise ShapeError(f"controller {source.controller.name} returned {(1, *step.shapes['u_nom'])}, "
@@ -166,16 +168,16 @@ def fused_networks(source: SafetyFilter, spec: StepSpec, params: RunTimeParams |
 
 
 def _trace_step(source: SafetyFilter, inputs: dict[str, int], params: RunTimeParams | None,
-                given: bool) -> tuple[Traced, dict[str, int]]:
+                given: bool, functional: bool = False) -> tuple[Traced, dict[str, int]]:
     """The traced step and its inputs: the controller traced in, else its ``u`` as the input ``k``."""
     outputs = ["u_nom", "A", "b", "h"]
     if not given:
         try:
-            return trace(step_function(source, list(inputs), params), inputs, outputs), inputs
+            return trace(step_function(source, list(inputs), params, functional), inputs, outputs), inputs
         except TraceError:
             pass
     inputs = {**inputs, "k": source.system.control_dim}
-    return trace(step_function(source, list(inputs), params), inputs, outputs), inputs
+    return trace(step_function(source, list(inputs), params, functional), inputs, outputs), inputs
 
 
 def baked_values(params: RunTimeParams) -> tuple[float, ...]:

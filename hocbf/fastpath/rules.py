@@ -17,6 +17,8 @@ from .program import Program, TraceError, Var
 Handler = Callable[..., Any]
 HANDLERS: dict[str, Handler] = {}
 _prog: list[Program] = []
+#: the graph node whose rule runs (set by `interpret.run_graph`: a rule that needs its arguments' strides reads them)
+current_node: list[Any] = []
 
 
 def _emit(op: str) -> Callable[..., Any]:

@@ -5,7 +5,7 @@ from typing import Any
 
 import numpy as np
 
-from .rules import _dim, _full, _obj, _register, _slicer, arr
+from .rules import _dim, _full, _obj, _register, _slicer, arr, current_node
 from .program import TraceError
 
 # shape ----------------------------------------------------------------------------------------
@@ -210,3 +210,13 @@ def _h_slice_scatter(a, src, dim=0, start=None, end=None, step=1):
     out = _obj(a).copy()
     out[_slicer(out.ndim, dim, slice(start, end, step))] = arr(src)
     return out
+
+
+# forward-mode autodiff's zeros ------------------------------------------------------------------
+
+@_register("_new_zeros_with_same_feature_meta")
+def _h_new_zeros_like_meta(a, other, *args):
+    meta = current_node[-1].meta.get("val") if current_node else None
+    if meta is None:
+        raise TraceError("_new_zeros_with_same_feature_meta without a traced shape")
+    return _full(tuple(meta.shape), 0.0)
