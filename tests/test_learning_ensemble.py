@@ -254,3 +254,39 @@ def test_exploration_noise_is_in_each_inputs_units():
     noise = ExplorationNoise(zero, 0.3, torch.Generator().manual_seed(0), input_scale(Quadish()))
     u = noise(torch.zeros(20000, 1, dtype=F64), torch.zeros(20000, dtype=F64))
     torch.testing.assert_close(u.std(0), torch.tensor([3.0, 0.15], dtype=F64), rtol=0.03, atol=0)
+
+
+class TwoInputs(hocbf.System):
+    """x' = u_0 (one state, two inputs: u_1 never moves x)."""
+
+    state_dim, control_dim = 1, 2
+
+    def f(self, x, t):
+        return torch.zeros_like(x)
+
+    def g(self, x, t):
+        return torch.tensor([[1.0, 0.0]], dtype=x.dtype).expand(x.shape[0], 1, 2)
+
+
+def test_an_input_absent_from_the_nominal_row_gets_no_learned_gain():
+    from hocbf.learning.mlp import entering
+    from hocbf.learning.trainer import fit_residual
+
+    # the rule is relative: a tiny gain in small units enters, a structural zero does not
+    gain = torch.tensor([[1e-7, 0.0, 3.0], [2e-7, 0.0, -1.0]], dtype=F64)
+    assert entering(gain, torch.tensor([1e8, 1.0, 1.0], dtype=F64)).tolist() == [True, False, True]
+    assert entering(torch.zeros(2, 2, dtype=F64), torch.ones(2, dtype=F64)).tolist() == [True, True]
+    # closed-loop data where u_1 follows the state: the real gain of u_0 is 0.7, u_1 has none
+    cbf = HOCBF.exponential(Position(), TwoInputs(), K=[1.0])
+    gen = torch.Generator().manual_seed(0)
+    x = 4 * torch.rand(400, 1, generator=gen, dtype=F64) - 2
+    u = torch.cat([torch.randn(400, 1, generator=gen, dtype=F64), 3 * x + 0.01 * torch.randn(400, 1, generator=gen,
+                                                                                              dtype=F64)], 1)
+    rows = {"x": x, "t": torch.zeros(400, dtype=F64), "u": u, "u_lower": torch.zeros(400, 0, 2, dtype=F64),
+            "targets": 0.7 * u[:, :1] + 0.2 * x}
+    model = MLPResidual.for_hocbf(cbf, hidden=(16, 16), members=3)
+    fit_residual(model, cbf, rows, TrainConfig(epochs=30, min_steps=300, batch_size=64), seed=0)
+    with torch.no_grad():
+        sigma = model(x, rows["t"]).sigma
+    assert float(sigma[:, 1].abs().max()) == 0.0  # u_1 cannot help the row, so the QP will not use it
+    assert abs(float(sigma[:, 0].mean()) + 0.3) < 0.1, float(sigma[:, 0].mean())  # u_0's gain error is learned
