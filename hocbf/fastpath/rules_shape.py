@@ -5,7 +5,7 @@ from typing import Any
 
 import numpy as np
 
-from .rules import _dim, _full, _obj, _register, _slicer, arr, current_node
+from .rules import _add, _dim, _full, _obj, _register, _slicer, _where3, arr, current_node
 from .program import TraceError
 
 # shape ----------------------------------------------------------------------------------------
@@ -163,6 +163,9 @@ def _h_index(a, indices):
 
 @_register("index_put", "index_put_", "_unsafe_index_put")
 def _h_index_put(a, indices, values, accumulate=False):
+    masked = _mask_put(a, indices, values, accumulate)
+    if masked is not None:
+        return masked
     out = _obj(a).copy()
     key = tuple(_index_array(i) for i in indices)
     if accumulate:
@@ -170,6 +173,22 @@ def _h_index_put(a, indices, values, accumulate=False):
     else:
         out[key] = _obj(values)
     return out
+
+
+def _mask_put(a: Any, indices: Any, values: Any, accumulate: bool) -> np.ndarray | None:
+    """``a[mask] = v`` (``+=`` when ``accumulate``) for a computed boolean ``mask`` over ``a``'s leading dims and
+    one value ``v``: ``where(mask, v, a)`` (``None``: not that case)."""
+    if len(indices) != 1 or indices[0] is None:
+        return None
+    mask, a, v = arr(indices[0]), _obj(a), _obj(values)
+    if mask.dtype != object or mask.shape != a.shape[:mask.ndim]:
+        return None
+    if v.size != 1:
+        raise TraceError("a boolean-mask assignment of a tensor of values (data-dependent count): write "
+                         "torch.where(mask, values, x) instead")
+    mask = mask.reshape(mask.shape + (1,) * (a.ndim - mask.ndim))
+    new = _add(a, v.reshape(())) if accumulate else np.broadcast_to(v.reshape(()), a.shape)
+    return _where3(mask, new, a)
 
 
 @_register("index_select")

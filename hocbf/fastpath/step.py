@@ -70,11 +70,13 @@ def functional_graph(fn: Callable[[Tensor, Tensor], Tensor], n: int) -> Callable
     """``fn(x: (1, n), t: (1,))`` as an aten graph without views or mutations (``functionalize``, on fake
     tensors: a Python branch on a value fails): in-place writes into fresh buffers and boolean-mask
     assignments become ``*_scatter`` / ``index_put`` ops, whose derivatives have scalar rules (autodiff of
-    the in-place code itself gives ``as_strided`` views of autograd's buffers)."""
+    the in-place code itself gives ``as_strided`` views of autograd's buffers). Small dense linear algebra
+    (``solve``, ``inv``, ``det``, ``cross``, ``cholesky``) becomes elementary ops (`linalg.DECOMPOSITIONS`)."""
     import warnings
 
     from torch.fx.experimental.proxy_tensor import make_fx
 
+    from .linalg import DECOMPOSITIONS
     from .program import TraceError
 
     x, t = torch.zeros(1, n, dtype=torch.float64), torch.zeros(1, dtype=torch.float64)
@@ -82,7 +84,7 @@ def functional_graph(fn: Callable[[Tensor, Tensor], Tensor], n: int) -> Callable
         warnings.simplefilter("ignore")
         try:
             gm = make_fx(torch.func.functionalize(lambda x_, t_: fn(x_, t_), remove="mutations_and_views"),
-                         tracing_mode="fake", _allow_non_fake_inputs=True)(x, t)
+                         tracing_mode="fake", decomposition_table=DECOMPOSITIONS, _allow_non_fake_inputs=True)(x, t)
         except Exception as exc:  # data-dependent control flow, .item(), numpy calls, ...
             raise TraceError(f"{getattr(fn, '__name__', 'a user function')} does not functionalize: "
                              f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from exc
