@@ -3,7 +3,11 @@
 The cache key is the SHA-256 of the source, the compiler (path and ``--version``), its flags and
 the platform (OS, machine, Python ABI), so a changed parameter (which changes the constants in the
 source), another compiler or another machine sharing the folder can never load a stale library.
-A cached library that does not load (truncated, foreign) is rebuilt; an unwritable cache folder
+The cache is the user's own: its folder is kept ``0700`` and must belong to the user, and only a library
+this cache built is loaded. Each build records the SHA-256 of the ``.so`` beside it (``k<key>.so.sha256``);
+before ``dlopen`` (which runs a library's constructors) the library and its record must belong to the user,
+be writable by no one else, and match. Anything else (a truncated, bit-flipped or planted file, one without
+the expected symbols) is rebuilt, with a `CacheWarning` where a record existed. An unusable cache folder
 falls back, with a `CacheWarning`, to a private temporary one.
 Set ``HOCBF_CACHE_DIR`` to move the cache, ``HOCBF_CC`` (or ``CC``) to pick the compiler, and
 ``HOCBF_CFLAGS_STRICT=1`` to build with `STRICT_FLAGS` (``-Wall -Wextra -Werror``, as CI does).
@@ -18,6 +22,7 @@ import hashlib
 import os
 import platform
 import shutil
+import stat
 import subprocess
 import sys
 import sysconfig
@@ -55,7 +60,7 @@ def compiler() -> str | None:
 
 
 def cache_dir() -> Path:
-    """Where compiled kernels are kept."""
+    """Where compiled kernels are kept (checked, and created ``0700``, by `private_folder`)."""
     root = os.environ.get("HOCBF_CACHE_DIR") or os.path.join(
         os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "hocbf", "kernels")
     return Path(root)
@@ -148,22 +153,76 @@ def build(source: str) -> ctypes.CDLL:
 
 
 def _cached(folder: Path, key: str, source: str, cc: str) -> ctypes.CDLL:
-    """Load ``k{key}.so`` from ``folder``, compiling it if absent or if it does not load (then once more)."""
+    """Load ``k{key}.so`` from ``folder`` where its recorded hash matches, else compile it and load what was built."""
+    private_folder(folder)
     lib = folder / f"k{key}.so"
-    if lib.exists():
+    if lib.exists() or lib.is_symlink():
+        problem = untrusted(lib)
+        if problem is None:
+            try:
+                return ctypes.CDLL(str(lib))
+            except OSError as exc:  # matched its record, yet does not load: rebuild it
+                problem = f"it does not load ({exc})"
+        if problem != _NO_RECORD:
+            warnings.warn(f"hocbf kernel cache: {lib} is not loaded: {problem}; rebuilding it", CacheWarning,
+                          stacklevel=3)
+        lib.unlink(missing_ok=True)
+        _record(lib).unlink(missing_ok=True)
+    return _compile(folder, lib, source, cc)
+
+
+#: the problem `untrusted` reports for a library this cache did not record (an older cache, a planted file)
+_NO_RECORD = "no hash was recorded for it"
+
+
+def private_folder(folder: Path) -> None:
+    """Create ``folder`` ``0700``, or check that it belongs to this user (then made ``0700``); `OSError` if not."""
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    info = folder.stat()
+    if info.st_uid != os.geteuid():
+        raise PermissionError(f"{folder} belongs to user id {info.st_uid}, not to this user ({os.geteuid()}): "
+                              "a kernel cache is private")
+    if stat.S_IMODE(info.st_mode) & 0o077:
+        os.chmod(folder, 0o700)  # ours: others may neither plant nor read kernels there
+
+
+def untrusted(lib: Path) -> str | None:
+    """Why ``lib`` must not be loaded (``None``: it is this user's, writable by no one else, and matches the
+    SHA-256 recorded when this cache built it)."""
+    record = _record(lib)
+    for path in (lib, record):
         try:
-            return ctypes.CDLL(str(lib))
-        except OSError:  # truncated or foreign: replace it
-            lib.unlink(missing_ok=True)
-    _compile(folder, lib, source, cc)
-    try:
-        return ctypes.CDLL(str(lib))
-    except OSError as exc:
-        raise BuildError(f"{cc} built {lib}, but it does not load: {exc}") from exc
+            info = os.stat(path, follow_symlinks=False)
+        except FileNotFoundError:
+            return _NO_RECORD if path is record else "it is missing"
+        if not stat.S_ISREG(info.st_mode):
+            return f"{path.name} is not a plain file"
+        if info.st_uid != os.geteuid():
+            return f"{path.name} belongs to user id {info.st_uid}, not to this user"
+        if stat.S_IMODE(info.st_mode) & 0o022:
+            return f"{path.name} is writable by others (mode {stat.S_IMODE(info.st_mode):o})"
+    want = record.read_text(encoding="ascii", errors="replace").strip()
+    have = _sha256(lib)
+    if have != want:
+        return f"its SHA-256 {have[:16]}... differs from the one recorded when it was built ({want[:16]}...): " \
+               "truncated, damaged or replaced"
+    return None
 
 
-def _compile(folder: Path, lib: Path, source: str, cc: str) -> None:
-    folder.mkdir(parents=True, exist_ok=True)
+def _record(lib: Path) -> Path:
+    return lib.with_name(lib.name + ".sha256")
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _compile(folder: Path, lib: Path, source: str, cc: str) -> ctypes.CDLL:
+    """Compile ``source`` into ``lib`` (and its hash record), and load the file that was built."""
     with tempfile.TemporaryDirectory(dir=folder) as tmp:
         src = Path(tmp) / "kernel.c"
         src.write_text(source)
@@ -171,4 +230,14 @@ def _compile(folder: Path, lib: Path, source: str, cc: str) -> None:
         proc = subprocess.run([cc, *flags(cc), "-o", str(out), str(src), "-lm"], capture_output=True, text=True)
         if proc.returncode != 0:
             raise BuildError(f"{cc} failed on a generated kernel: {proc.stderr.strip()[:2000]}")
+        os.chmod(out, 0o700)  # whatever the umask: writable by this user only
+        record = Path(tmp) / "kernel.so.sha256"
+        record.write_text(_sha256(out) + "\n", encoding="ascii")
+        os.chmod(record, 0o600)
+        try:
+            loaded = ctypes.CDLL(str(out))  # what this process built, whatever a concurrent build writes
+        except OSError as exc:
+            raise BuildError(f"{cc} built {lib}, but it does not load: {exc}") from exc
         os.replace(out, lib)  # atomic: a concurrent build of the same key is harmless
+        os.replace(record, _record(lib))
+    return loaded
