@@ -15,11 +15,30 @@ DESCRIPTION = ("Safety filters with learned high-order control barrier functions
                "figures, fit residuals to a robot log, list the plugins, or start a study for a new system.")
 
 
+def _imports(args: argparse.Namespace, near: str | Path | None) -> list[str]:
+    """``--import`` names resolved as every command does: ``NAME.py`` next to ``near`` (the study file; a run
+    folder: in it, then beside it) first, then in the current folder, else a module name (`hocbf.study.imports`)."""
+    from .study.imports import resolve_imports
+
+    if near is None:
+        return resolve_imports(args.imports, [None])
+    near = Path(near)
+    return resolve_imports(args.imports, [near, near.parent, None] if near.is_dir() else [near.parent, None])
+
+
+def _import_now(args: argparse.Namespace, near: str | Path | None) -> None:
+    """Import the ``--import`` modules now (commands that build plugins themselves: fit, train-policy, ...)."""
+    from .study.config import import_modules
+
+    import_modules(_imports(args, near), None, f"hocbf {args.command}", "--import")
+
+
 def _run(args: argparse.Namespace) -> int:
     from .study import Study, format_table, load_study
     from .study.executors import make_executor, with_flags
 
-    study = Study(load_study(args.study, quick=args.quick, imports=args.imports))  # worker processes re-import
+    imports = _imports(args, args.study)
+    study = Study(load_study(args.study, quick=args.quick, imports=imports))  # worker processes re-import
     study.check()
     spec = with_flags(study.config.executor, args.executor, workers=args.workers, address=args.address,
                       cpus_per_task=args.ray_cpus_per_task, gpus_per_task=args.ray_gpus_per_task)
@@ -68,11 +87,12 @@ def _plugins(args: argparse.Namespace) -> int:
 def _plot(args: argparse.Namespace) -> int:
     from .study.plots import plot_run
 
-    written = plot_run(Path(args.out), formats=tuple(args.format))
+    imports = _imports(args, args.out)
+    written = plot_run(Path(args.out), formats=tuple(args.format), imports=imports)
     if args.animate:
         from .study.animate import animate_run
 
-        written += animate_run(Path(args.out))
+        written += animate_run(Path(args.out), imports=imports)
     for path in written:
         print(path)
     return 0
@@ -84,7 +104,8 @@ def _render(args: argparse.Namespace) -> int:
 
     try:
         path = render_run(Path(args.out), cell=args.cell, start=args.start, methods=args.method, fmt=args.format,
-                          frames=args.frames, path=None if args.to is None else Path(args.to))
+                          frames=args.frames, path=None if args.to is None else Path(args.to),
+                          imports=_imports(args, args.out))
     except NoGLError as exc:  # a headless machine without EGL/OSMesa: nothing to draw with, not a failure
         print(f"hocbf render: skipped: {exc}", file=sys.stderr)
         return 0
@@ -99,7 +120,7 @@ def _fit(args: argparse.Namespace) -> int:
     from .study.scene import build_scene
     from .study.training import train_config
 
-    config = load_study(args.study)
+    config = load_study(args.study, imports=_imports(args, args.study))
     cells = {c.name: c for c in config.cells}
     if args.cell is not None and args.cell not in cells:
         raise ConfigError(f"{args.study}: no sweep cell {args.cell!r}; the cells are {list(cells)}")
@@ -134,7 +155,8 @@ def fit_usage(study: str, cell: str | None, checkpoint: Path) -> str:
 def _new_study(args: argparse.Namespace) -> int:
     from .study.template import study_template
 
-    text = study_template(args.system)
+    _import_now(args, None if args.out is None else Path(args.out).parent)
+    text = study_template(args.system, imports=args.imports)
     if args.out is None:
         sys.stdout.write(text)
         return 0
@@ -161,6 +183,7 @@ def _train_policy(args: argparse.Namespace) -> int:
     except ModuleNotFoundError as exc:  # the rl extra is missing: the message names it
         raise ConfigError(str(exc)) from exc
 
+    _import_now(args, args.study)
     steps = DEFAULT_STEPS if args.steps is None else args.steps
     report = train_policy(args.study, out=args.out, algo=args.algo, steps=steps, seed=args.seed,
                           shield=args.shield, cell=args.cell, progress=not args.no_progress)
@@ -169,6 +192,13 @@ def _train_policy(args: argparse.Namespace) -> int:
     print(f"{report.path}: deterministic, unfiltered, from the study's evaluation starts: goal reached "
           f"{reached:.0%}, safe {safe:.0%}")
     return 0
+
+
+def _import_option(command: argparse.ArgumentParser, near: str) -> None:
+    """The ``--import`` option, the same on every command."""
+    command.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
+                         help=f"import MODULE first (repeatable), a module that calls hocbf.register: MODULE.py next "
+                              f"to {near}, else in the current folder, else a module on the Python path")
 
 
 def parser() -> argparse.ArgumentParser:
@@ -201,8 +231,7 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("--no-progress", action="store_true",
                      help="no progress output (without a terminal it is one plain line per finished cell)")
     run.add_argument("--no-plot", action="store_true", help="skip the PNG figures drawn at the end")
-    run.add_argument("--import", dest="imports", action="append", default=[], metavar="MODULE",
-                     help="import MODULE first (repeatable): a module, or MODULE.py here, that calls hocbf.register")
+    _import_option(run, "the study file")
     run.set_defaults(func=_run)
 
     schema = sub.add_parser("schema", help="the JSON Schema of study files (for taplo / Even Better TOML)")
@@ -217,6 +246,7 @@ def parser() -> argparse.ArgumentParser:
     plot.add_argument("--format", nargs="+", default=["png", "pdf"], help="file formats (default: png pdf)")
     plot.add_argument("--animate", action="store_true",
                       help="also a GIF per cell: one rollout per method, the obstacles moving (figures/*.gif)")
+    _import_option(plot, "the run folder")
     plot.set_defaults(func=_plot)
 
     render = sub.add_parser("render", help="frames of one recorded rollout of a finished run (PNG strip or GIF): "
@@ -234,6 +264,7 @@ def parser() -> argparse.ArgumentParser:
     render.add_argument("--frames", type=int, help="frames (default: 6 in a strip, 60 in a GIF)")
     render.add_argument("--to", metavar="FILE",
                         help="the file to write (default: OUT/figures/render-<cell>-start<i>.<format>)")
+    _import_option(render, "the run folder")
     render.set_defaults(func=_render)
 
     fit = sub.add_parser("fit", help="learn residuals from a logged robot run (CSV), with a study file's "
@@ -248,6 +279,7 @@ def parser() -> argparse.ArgumentParser:
     fit.add_argument("--control", nargs="+", help="the control columns (default: the system's names, else u0 ...)")
     fit.add_argument("--run", default="run", help="the column of recording ids, if any (default: run)")
     fit.add_argument("--epochs", type=int, help="passes over the log (default: the study's epochs x rounds)")
+    _import_option(fit, "the study file")
     fit.set_defaults(func=_fit)
 
     train = sub.add_parser("train-policy", help="train a go-to-goal policy (TRPO, the paper's, or PPO) on a study's "
@@ -261,12 +293,14 @@ def parser() -> argparse.ArgumentParser:
     train.add_argument("--shield", action="store_true",
                        help="train inside SafetyFilterWrapper: the study's nominal filter shields exploration")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _import_option(train, "the study file")
     train.set_defaults(func=_train_policy)
 
     new = sub.add_parser("new-study", help="print (or write) a commented study file for a registered system")
     new.add_argument("--system", required=True, help="a systems plugin, e.g. unicycle (see: hocbf plugins)")
     new.add_argument("--out", help="write the file here instead of printing it")
     new.add_argument("--force", action="store_true", help="replace --out if it exists")
+    _import_option(new, "--out")
     new.set_defaults(func=_new_study)
     return p
 

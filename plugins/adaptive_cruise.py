@@ -21,6 +21,7 @@ class AdaptiveCruise(System):
     defaults = {"mass": 1650.0, "f0": 0.1, "f1": 5.0, "f2": 0.25, "v0": 13.89}
     control_bounds = ((-0.3 * 1650.0 * 9.81,), (0.3 * 1650.0 * 9.81,))
     state_names = ("v", "z")
+    state_units, time_unit = ("m/s", "m"), "s"
 
     def rolling_resistance(self, v: Tensor) -> Tensor:
         """``F_r(v) = f0 + f1 v + f2 v²`` (N) for speeds ``v: (B,)``."""

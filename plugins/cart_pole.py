@@ -23,6 +23,8 @@ class CartPole(System):
     defaults = {"m_cart": 1.0, "m_pole": 0.1, "l": 0.5, "gravity": 9.81}
     control_bounds = ((-10.0,), (10.0,))
     state_names = ("p", "theta", "v", "omega")
+    state_labels = ("p", "θ", "v", "ω")  # the figures' axis text
+    state_units, time_unit = ("m", "rad", "m/s", "rad/s"), "s"
 
     def f(self, x: Tensor, t: Tensor) -> Tensor:
         s, c, w = torch.sin(x[:, 1]), torch.cos(x[:, 1]), x[:, 3]

@@ -14,6 +14,9 @@ class DoubleIntegrator(System):
     control_dim = 2
     defaults = {"mass": 1.0, "drag": 0.0}
     control_bounds = ((-1.0, -1.0), (1.0, 1.0))
+    #: axis text of the figures (``state_names``, the columns `hocbf fit` reads, stay x0..x3)
+    state_labels = ("px", "py", "vx", "vy")
+    state_units, time_unit = ("m", "m", "m/s", "m/s"), "s"
 
     def f(self, x: Tensor, t: Tensor) -> Tensor:
         v = x[:, 2:]

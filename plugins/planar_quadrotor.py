@@ -22,6 +22,8 @@ class PlanarQuadrotor(System):
     defaults = {"mass": 1.0, "inertia": 0.01, "gravity": 9.81}
     control_bounds = ((0.0, -0.5), (19.62, 0.5))
     state_names = ("x", "z", "theta", "vx", "vz", "omega")
+    state_labels = ("x", "z", "θ", "vx", "vz", "ω")  # the figures' axis text
+    state_units, time_unit = ("m", "m", "rad", "m/s", "m/s", "rad/s"), "s"
 
     def f(self, x: Tensor, t: Tensor) -> Tensor:
         zero = torch.zeros_like(x[:, 0])

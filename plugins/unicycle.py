@@ -19,6 +19,9 @@ class Unicycle(System):
     control_dim = 1
     defaults = {"r": 0.1, "L": 0.1, "u": 1.0}
     control_bounds = ((-1.0,), (1.0,))
+    #: axis text of the figures (``state_names``, the columns `hocbf fit` reads, stay x0, x1, x2)
+    state_labels = ("x", "y", "θ")
+    state_units, time_unit = ("m", "m", "rad"), "s"
 
     def f(self, x: Tensor, t: Tensor) -> Tensor:
         speed = self.r * self.u

@@ -22,8 +22,10 @@ from ..errors import ConfigError  # noqa: E402
 from . import results  # noqa: E402
 from . import style as st  # noqa: E402
 from .config import Cell, StudyConfig  # noqa: E402
-from .plots import Arrays, _limits, _plane, cell_slugs, h_starts, load_run, obstacle_fields, trajectories_of  # noqa: E402
-from .scene import build_scene, build_system  # noqa: E402
+from .plants import build_plant, system_changes  # noqa: E402
+from .plots import (Arrays, _limits, _plane, cell_slugs, h_starts, load_run, obstacle_fields,  # noqa: E402
+                    position_entries, trajectories_of)
+from .scene import build_system  # noqa: E402
 
 #: what `render_run` writes
 FORMATS = ("png", "gif")
@@ -72,17 +74,23 @@ class Recorded:
 
 
 def render_run(out: Path, cell: str | None = None, start: int | None = None, methods: Sequence[str] | None = None,
-               fmt: str = "png", frames: int | None = None, path: Path | None = None, size: int = SIZE) -> Path:
+               fmt: str = "png", frames: int | None = None, path: Path | None = None, size: int = SIZE,
+               imports: Sequence[str] = ()) -> Path:
     """Frames of rollout ``start`` of ``cell`` (default: the first cell, the first start unsafe under nominal)
     under ``methods`` into ``path`` (default ``OUT/figures/render-<cell>-start<i>.<fmt>``); the written path.
 
-    `hocbf.study.render_gl.NoGLError` where a MuJoCo plant's run cannot be drawn for want of OpenGL."""
+    `hocbf.study.render_gl.NoGLError` where a MuJoCo plant's run cannot be drawn for want of OpenGL. The run's
+    own imports are not run (``imports``: `hocbf.study.plots.load_run`)."""
     out = Path(out)
     if fmt not in FORMATS:
         raise ConfigError(f"--format {fmt!r}: hocbf render writes {' or '.join(FORMATS)}")
     if frames is not None and (frames < 1 or (fmt == "gif" and frames < 2)):
         raise ConfigError(f"--frames {frames}: give at least {2 if fmt == 'gif' else 1}")
-    config, _ = load_run(out)
+    config, _ = load_run(out, imports)
+    if not _plane(config):
+        raise ConfigError(f"{out}: the study's position has one state entry ({position_entries(config)}), so there "
+                          "is no plane to replay it in; its figures plot the states against time: hocbf plot "
+                          f"{out}")
     the_cell = _pick_cell(config, cell, out)
     arrays = trajectories_of(out, the_cell)
     if not arrays:
@@ -128,7 +136,7 @@ def _with_moments(ks: np.ndarray, moments: list[int]) -> np.ndarray:
 def _window(config: StudyConfig, arrays: Arrays, rolls: list[Recorded]) -> tuple[tuple, tuple]:
     """The drawn window: the figures' (``[plot]`` limits), widened to hold the drawn paths, square."""
     plane = _plane(config)
-    (x0, x1), (y0, y1) = _limits(config, arrays, plane)
+    (x0, x1), (y0, y1) = _limits(config, arrays, plane)  # the drawn paths widen it below
     pts = np.concatenate([r.x[: r.steps + 1][:, plane] for r in rolls])
     pts = pts[np.isfinite(pts).all(1)]
     if len(pts):
@@ -171,7 +179,9 @@ def _pick_start(config: StudyConfig, arrays: Arrays, start: int | None) -> int:
 def _frame_maker(config: StudyConfig, cell: Cell, rolls: list[Recorded], xlim: tuple, ylim: tuple,
                  size: int) -> tuple[Frame, str]:
     """How one frame is drawn: MuJoCo where the cell's plant can pose a recorded state, else matplotlib."""
-    plant = build_scene(config, cell).plant
+    nominal = build_system(config)  # the plant alone: no controller (a policy file) is loaded to replay states
+    plant = build_plant(config, cell, nominal, nominal.with_params(**system_changes(cell))) \
+        if config.plant is not None else None
     while plant is not None and hasattr(plant, "inner"):  # wrappers change what is measured, not the body
         plant = plant.inner
     if plant is not None and hasattr(plant, "posed") and hasattr(plant, "mj_model"):

@@ -195,18 +195,28 @@ def reproducible(table: pd.DataFrame) -> pd.DataFrame:
 
 def format_table(table: pd.DataFrame) -> str:
     """The results table as text (the main columns; rates as percentages, as the figures print them;
-    ``-`` where a value does not apply, e.g. ``goal_rate`` of a study without ``[goal]``)."""
+    ``-`` where a value does not apply, e.g. ``goal_rate`` of a study without ``[goal]`` or every measure of
+    ``oracle`` on a plant without a model; the ``note`` column where a row has one, as in the docs)."""
     from .style import percent
 
     cols = [c for c in SHOWN_COLUMNS if c in table.columns]
-    shown = table[cols].copy()
-    for col in ("safe_rate", "safe_rate_tol", "goal_rate"):
-        if col in shown:
-            shown[col] = shown[col].map(lambda v: percent(float(v)) if pd.notna(v) else "-")
-    for col in ("train_seconds", "eval_seconds"):
-        if col in shown:
-            shown[col] = shown[col].map(lambda v: f"{v:.1f}" if pd.notna(v) else "")
-    for col in ("min_h", "median_min_h", "residual_rmse"):
-        if col in shown:
-            shown[col] = shown[col].map(lambda v: f"{v:.4g}" if pd.notna(v) else "-")
+    if "note" in table.columns and table["note"].fillna("").astype(str).str.strip().any():
+        cols.append("note")
+    shown = table[cols].copy().astype(object)
+    formats = {**dict.fromkeys(("safe_rate", "safe_rate_tol", "goal_rate"), lambda v: percent(float(v))),
+               **dict.fromkeys(("train_seconds", "eval_seconds"), lambda v: f"{v:.1f}"),
+               **dict.fromkeys(("min_h", "median_min_h", "residual_rmse"), lambda v: f"{v:.4g}")}
+    for col in cols:
+        fmt = formats.get(col, lambda v: v)
+        shown[col] = shown[col].map(lambda v, fmt=fmt: "-" if _missing(v) else fmt(v))
     return shown.to_string(index=False)
+
+
+def _missing(value: Any) -> bool:
+    """Whether a table cell holds no value (NaN, ``pd.NA``, ``None``; a blank ``trust`` or ``note`` too)."""
+    if isinstance(value, str):
+        return not value.strip()
+    try:
+        return bool(pd.isna(value))
+    except (TypeError, ValueError):
+        return False

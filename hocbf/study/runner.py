@@ -19,7 +19,7 @@ import torch
 
 from ..errors import ConfigError, HocbfError
 from ..plant import simulate_plant
-from ..simulate import Trajectory, simulate
+from ..simulate import Trajectory, barrier_values, simulate
 from . import folder, results
 from .config import Cell, StudyConfig, load_study
 from .executors import Executor, make_executor
@@ -274,7 +274,7 @@ class Study:
                 t0 = torch.full((x0.shape[0],), cfg.integration.t0, dtype=x0.dtype)
                 u0 = torch.zeros(x0.shape[0], scene.real.control_dim, dtype=x0.dtype)
                 dx = scene.real.dynamics(x0, t0, u0)
-                h0 = torch.stack([b.h(x0, t0) for b in scene.barriers], 1)
+                h0 = barrier_values(scene.barriers, x0, t0)  # (N, rows): a vector barrier gives several
         except HocbfError as exc:
             raise ConfigError(f"{where}: {type(exc).__name__}: {exc}") from exc
         except Exception as exc:  # a plugin's own arithmetic (L = 0: ZeroDivisionError)

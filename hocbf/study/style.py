@@ -17,18 +17,20 @@ METHOD_STYLE = {
     "learned": {"color": OKABE_ITO["blue"], "ls": "-", "marker": "o"},
     "learned-nomargin": {"color": OKABE_ITO["sky"], "ls": "--", "marker": "^"},
     "learned-top": {"color": OKABE_ITO["purple"], "ls": "-.", "marker": "D"},
-    "oracle": {"color": OKABE_ITO["green"], "ls": (0, (1, 1.5)), "marker": "v"},
+    "oracle": {"color": OKABE_ITO["green"], "ls": (0, (2.5, 1.5)), "marker": "v"},
 }
 #: rollouts in the trajectory panels: safe, unsafe
 SAFE, UNSAFE = OKABE_ITO["blue"], OKABE_ITO["vermillion"]
 OBSTACLE, OBSTACLE_EDGE = OKABE_ITO["yellow"], "#8a7a00"
 GOAL, START = OKABE_ITO["green"], OKABE_ITO["grey"]
-#: the time axis (the study's dt is in the model's time unit)
-TIME_LABEL = "time t (model time unit)"
+#: the time axis (the study's dt is in the model's time unit; a system's ``time_unit`` names it)
+TIME_LABEL = "time t"
 
 RC = {"font.size": 10, "axes.titlesize": 10, "axes.labelsize": 10, "legend.fontsize": 9, "xtick.labelsize": 9,
       "ytick.labelsize": 9, "figure.dpi": 100, "savefig.dpi": 150, "axes.grid": True, "grid.alpha": 0.25,
-      "legend.framealpha": 0.9}
+      "legend.framealpha": 0.9,
+      # TrueType (Type 42) fonts in PDF and PS: IEEE PDF eXpress and most publishers refuse Type 3
+      "pdf.fonttype": 42, "ps.fonttype": 42}
 
 
 def method_style(method: str, k: int = 0) -> dict:
@@ -52,10 +54,16 @@ def percent(rate: float) -> str:
 
 
 def state_label(system: object, index: int) -> str:
-    """The axis label of state entry ``index``: the system's ``state_names``/``state_units`` if it has them,
-    else ``x_index`` in the system's own unit."""
-    names = getattr(system, "state_names", None) or ()
+    """The axis label of state entry ``index``: the system's ``state_labels`` (axis text), else its
+    ``state_names``, else ``state i``; with its ``state_units`` entry in brackets where the system gives one."""
+    names = getattr(system, "state_labels", None) or getattr(system, "state_names", None) or ()
     units = getattr(system, "state_units", None) or ()
-    name = names[index] if index < len(names) else f"$x_{{{index}}}$"
-    unit = units[index] if index < len(units) else "model unit"
-    return f"{name} ({unit})"
+    name = str(names[index]) if index < len(names) else f"state {index}"
+    unit = str(units[index]) if index < len(units) and units[index] else ""
+    return f"{name} ({unit})" if unit else name
+
+
+def time_label(system: object) -> str:
+    """The time axis' label: ``time t (s)`` where the system gives a ``time_unit``, else ``time t``."""
+    unit = getattr(system, "time_unit", None)
+    return f"{TIME_LABEL} ({unit})" if unit else TIME_LABEL

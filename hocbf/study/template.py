@@ -3,6 +3,7 @@ dimensions and control bounds filled in, that loads as written (edit the obstacl
 from __future__ import annotations
 
 import re
+from collections.abc import Sequence
 
 from ..registry import lookup, plugins
 
@@ -20,8 +21,9 @@ def _toml(value: object) -> str:
     return f'"{value}"'
 
 
-def study_template(system_name: str) -> str:
-    """The TOML text of a new study on the registered system ``system_name``."""
+def study_template(system_name: str, imports: Sequence[str] = ()) -> str:
+    """The TOML text of a new study on the registered system ``system_name``; ``imports`` (the modules that
+    register it, ``hocbf new-study --import``) become its ``[study] imports`` line."""
     cls = lookup("systems", system_name)  # an unknown name lists the registered ones
     n, m = int(cls.state_dim), int(cls.control_dim)
     defaults = dict(getattr(cls, "defaults", {}) or {})
@@ -44,6 +46,11 @@ def study_template(system_name: str) -> str:
         f'name = "{re.sub(r"[^A-Za-z0-9_-]+", "-", system_name)}-study"',
         'description = "What this study shows"',
         "seed = 0",
+    ]
+    if imports:
+        lines.append(f"imports = {_toml(list(imports))}   # modules that register plugins: NAME.py next to this "
+                     "file, or on the Python path")
+    lines += [
         "",
         "[system]",
         f'name = "{system_name}"',
