@@ -41,4 +41,5 @@ nav:
   - Performance: performance.md
   - The fast path: fastpath.md
   - Scaling out: scaling.md
+  - Security: security.md
   - API: api.md

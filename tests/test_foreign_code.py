@@ -198,3 +198,24 @@ def test_a_policy_that_needs_a_pickled_object_is_refused(tmp_path):
             dst.writestr(name, data)
     with pytest.raises(ConfigError, match="policy class from module 'somewhere.else'"):
         PolicyController(uni, str(tmp_path / "dict.zip"))
+
+
+# --- the security page --------------------------------------------------------------------------------
+
+def test_the_security_page_is_in_the_docs_and_names_what_exists():
+    import re
+
+    root = Path(__file__).resolve().parents[1]
+    page = (root / "docs" / "security.md").read_text()
+    assert "Security: security.md" in (root / "mkdocs.yml").read_text()
+    for heading in ("## A study file", "## A run folder", "## A checkpoint", "## A policy zip", "## The kernel cache"):
+        assert heading in page
+    for test in set(re.findall(r"tests/test_\w+\.py", page)):
+        assert (root / test).is_file(), test
+    from hocbf.fastpath import cbuild
+    from hocbf.study import config
+
+    from hocbf_plugins import policy_controller
+
+    assert callable(config.check_imports) and callable(cbuild.untrusted) and callable(policy_controller.safe_objects)
+    assert "(security.md)" in (root / "docs" / "rl.md").read_text()
