@@ -4,15 +4,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
-import copy
-
 import torch
 from torch import Tensor
 
 from ..chain import sample_states
-from ..qp import OPTIMAL, QPProblem, row_norms, violation
+from ..qp import OPTIMAL
 from .network import DenseResidual
-from .plan import EXACT_SOLVERS, Kernel
+from . import certificate
+from .plan import Kernel
 
 if TYPE_CHECKING:
     from ..safety_filter import SafetyFilter
@@ -29,8 +28,9 @@ def disagreement(source: SafetyFilter, kernel: Kernel, execute: Execute,
                  extras: Callable[[Kernel, Tensor, Tensor, Tensor], list[Tensor]]) -> str | None:
     """Why ``kernel`` disagrees with ``source``'s autodiff filter on sample states (``None``: it agrees).
 
-    Each output (``u_nominal, a, b, h`` and the fused ``u``) must match to `VALIDATION_TOL`
-    relative to ``1 + |autodiff|`` (``1e-5`` for ``u`` against an inexact backend). The user's
+    The rows (``u_nominal, a, b, h``) must match autodiff's to `VALIDATION_TOL` relative to their scale
+    (`relative_error`); a fused QP's ``u`` must pass its optimality certificate (`certificate.residual`, relative
+    to the problem's scale), whatever a reference solver reaches. The user's
     controller is called once (not at all when it runs in torch: it may draw random numbers,
     whose generator must not advance), so validation has no side effects.
     """
@@ -55,46 +55,39 @@ def disagreement(source: SafetyFilter, kernel: Kernel, execute: Execute,
     if not kernel.torch_controller:
         with torch.no_grad():
             k = source.controller(x, t)
+    checks = [("u_nominal", got[:, off["u_nom"]:off["u_nom"] + m], k),
+              ("a", got[:, off["A"]:off["A"] + q * m], A.reshape(len(x), -1)),
+              ("b", got[:, off["b"]:off["b"] + q], b),
+              ("h", got[:, off["h"]:off["h"] + q], h)]
+    for name, g, w in checks:
+        err = relative_error(g, w)
+        if not err <= VALIDATION_TOL:
+            return f"its {name} differs from the autodiff filter's by {err:.3g} (relative to its scale) on sample states"
+    if spec.qp is None:
+        return None
     box = source.system.bounds(x)
-    lb, ub = (None, None) if box is None else (box[0].expand(len(x), m), box[1].expand(len(x), m))
-    checks = [("u_nominal", got[:, off["u_nom"]:off["u_nom"] + m], k, VALIDATION_TOL),
-              ("a", got[:, off["A"]:off["A"] + q * m], A.reshape(len(x), -1), VALIDATION_TOL),
-              ("b", got[:, off["b"]:off["b"] + q], b, VALIDATION_TOL),
-              ("h", got[:, off["h"]:off["h"] + q], h, VALIDATION_TOL)]
-    if spec.qp is not None:
-        exact = getattr(source.solver, "name", "") in EXACT_SOLVERS
-        with torch.no_grad():
-            ref = _policy_solver(source.solver)(QPProblem(k.to(torch.float64), A, b, lb, ub))
-        fused_u = got[:, off["u"]:off["u"] + m]
-        feasible = ref.status == OPTIMAL
-        checks.append(("u", fused_u[feasible], ref.u[feasible], VALIDATION_TOL if exact else 1e-5))
-        if not bool(feasible.all()):
-            # relaxed states: the least violation first (the policy's objective), then u. The torch
-            # backends solve stage 1 as an ε-regularized KKT system whose conditioning leaves u within
-            # ~1e-8 there; the fused dense QP (QR updates) is the more exact of the two
-            relaxed = ~feasible
-            problem = QPProblem(k.to(torch.float64)[relaxed], A[relaxed], b[relaxed])
-            unit = row_norms(problem.A)
-            checks.append(("row violation", violation(problem, fused_u[relaxed]) / unit,
-                           violation(problem, ref.u[relaxed]) / unit, VALIDATION_TOL))
-            checks.append(("u on relaxed states", fused_u[relaxed], ref.u[relaxed], RELAXED_TOL))
-    for name, g, w, tol in checks:
-        if not g.numel():
-            continue
-        err = float(((g - w).abs() / (1 + w.abs())).max())
-        if not err <= tol:
-            return f"its {name} differs from the autodiff filter's by {err:.3g} on sample states"
+    lb, ub = ((torch.full((len(x), m), -torch.inf, dtype=torch.float64),) * 2 if box is None else
+              (box[0].expand(len(x), m), box[1].expand(len(x), m)))
+    if box is None:
+        ub = -lb
+    fused_u, status = got[:, off["u"]:off["u"] + m], got[:, off["status"]]
+    rho = float(source.solver.slack_weight) if getattr(source.solver, "policy", None) == "slack" else 0.0
+    # the fused QP by its own optimality certificate (KKT, and the least violation's optimality on relaxed
+    # states), not by a reference solver: the torch backends' ε-regularized stage 1 may be the less exact one
+    res = certificate.residual(k.to(torch.float64).numpy(), A.numpy(), b.numpy(), lb.to(torch.float64).numpy(),
+                               ub.to(torch.float64).numpy(), fused_u.numpy(), (status != OPTIMAL).numpy(), rho)
+    worst = float(res.max(initial=0.0))
+    if not worst <= certificate.CERTIFICATE_TOL:
+        return (f"its fused QP's optimality certificate (KKT residual relative to the problem's scale) is {worst:.3g} "
+                f"> {certificate.CERTIFICATE_TOL:g} on sample states")
     return None
 
 
-#: how close ``u`` must come on relaxed (least-violation) states, whose violations match to `VALIDATION_TOL`
-RELAXED_TOL = 1e-6
-
-
-def _policy_solver(solver):
-    """The backend as the kernel applies it: ``raise`` is checked after the (least-violation) solve."""
-    if getattr(solver, "policy", None) != "raise":
-        return solver
-    relaxed = copy.copy(solver)
-    relaxed.policy = "least-violation"
-    return relaxed
+def relative_error(got: Tensor, want: Tensor) -> float:
+    """``max |got − want|`` relative to each state's scale of that output (``max |want|, |got|`` over it)."""
+    if not want.numel():
+        return 0.0
+    scale = torch.maximum(got.abs(), want.abs()).amax(-1, keepdim=True)
+    diff = (got - want).abs()
+    err = torch.where(scale > 0, diff / torch.where(scale > 0, scale, torch.ones_like(scale)), diff)
+    return float(err.max())
