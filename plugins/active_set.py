@@ -35,6 +35,14 @@ class ActiveSetQP(QPBackend):
         A, b = problem.A.to(k), problem.b.to(k)
         (B, q, m) = A.shape
         lb, ub = problem.bounds()
+        box = (lb, ub)
+        pinned = lb == ub  # (B, m): u_j = lb_j is fixed; its two box rows are one equality the search cannot hold
+        if bool(pinned.any()):
+            fixed = torch.where(pinned, lb, 0.0)
+            k = torch.where(pinned, lb, k)
+            b = b - (A * fixed[:, None, :]).sum(-1)  # the rows on the free inputs, with the fixed ones moved over
+            A = torch.where(pinned[:, None, :], 0.0, A)
+            lb, ub = torch.where(pinned, -torch.inf, lb), torch.where(pinned, torch.inf, ub)
         eye = torch.eye(m, dtype=k.dtype, device=k.device).expand(B, m, m)
         C = torch.cat([A, eye, -eye], 1)
         d = torch.cat([b, lb, -ub], 1)
@@ -51,7 +59,7 @@ class ActiveSetQP(QPBackend):
             u = u.clone()
             u[bad] = (y / D)[:, :m]
         status = torch.where(ok, OPTIMAL, RELAXED).to(torch.int64)
-        return QPResult(u=torch.minimum(torch.maximum(u, lb), ub), status=status)
+        return QPResult(u=torch.minimum(torch.maximum(u, box[0]), box[1]), status=status)
 
 
 def _dual_active_set(C: Tensor, d: Tensor, x0: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
