@@ -48,8 +48,9 @@ def _run(args: argparse.Namespace) -> int:
         table = study.run(out, resume=args.resume, progress=not args.no_progress, executor=executor,
                           overwrite=args.overwrite)
     except KeyboardInterrupt:
-        print(f"hocbf run: interrupted; the finished cells are in {out}: add --resume to continue",
-              file=sys.stderr)
+        from .study.progress import say
+
+        say(f"hocbf run: interrupted; the finished cells are in {out}: add --resume to continue")
         return 130
     print(f"{study.config.name}: {len(study.cells)} cell(s) x {len(study.config.evaluation.methods)} method(s) "
           f"-> {Path(out) / 'results.csv'}")
@@ -316,12 +317,20 @@ def _silence_stdout() -> None:
         pass
 
 
-def _one_line_warnings(command: str) -> Callable[..., str]:
-    """Warnings print as ``hocbf COMMAND: warning: Category: message``, without the source line under them;
-    returns the formatter it replaced."""
-    previous = warnings.formatwarning
+def _one_line_warnings(command: str) -> tuple[Callable[..., str], Callable[..., None]]:
+    """Warnings print as ``hocbf COMMAND: warning: Category: message``, without the source line under them, and
+    above a running progress bar (tqdm.write), not into it; returns the formatter and the printer it replaced."""
+    from .study.progress import say
+
+    previous = warnings.formatwarning, warnings.showwarning
     warnings.formatwarning = lambda message, category, *_args, **_kw: (
         f"hocbf {command}: warning: {category.__name__}: {message}\n")
+
+    def show(message, category, filename, lineno, file=None, line=None) -> None:
+        say(warnings.formatwarning(message, category, filename, lineno, line), file)
+
+    if hasattr(sys.stderr, "isatty") and sys.stderr.isatty():  # a bar is drawn only on a terminal
+        warnings.showwarning = show
     return previous
 
 
@@ -341,7 +350,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         _silence_stdout()
         return 141
     finally:
-        warnings.formatwarning = previous
+        warnings.formatwarning, warnings.showwarning = previous
 
 
 if __name__ == "__main__":

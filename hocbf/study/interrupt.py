@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import signal
-import sys
 import threading
 from collections.abc import Iterator
 
@@ -20,11 +19,15 @@ def graceful_stop() -> Iterator[threading.Event]:
         return
 
     def handler(signum: int, frame: object) -> None:
+        from .progress import say  # above the progress bar, not inside it
+
+        name = signal.Signals(signum).name
         if stop.is_set():
+            say(f"hocbf: {name} again: stopping now; the cells finished so far are kept")
             raise KeyboardInterrupt
         stop.set()
-        print(f"hocbf: {signal.Signals(signum).name}: finishing the running cell(s) and keeping them; no new cell "
-              "starts (interrupt again to stop now)", file=sys.stderr)
+        say(f"hocbf: {name}: finishing the running cell(s) and keeping them; no new cell starts (interrupt again "
+            "to stop now)")
 
     old = {s: signal.signal(s, handler) for s in SIGNALS}
     try:

@@ -27,6 +27,11 @@ class PlainProgress:
         pass
 
 
+def say(text: str, file: TextIO | None = None) -> None:
+    """Print a line of ``text`` to ``file`` (default stderr) above any running tqdm bar, not into it."""
+    tqdm.write(text.rstrip("\n"), file=file or sys.stderr)
+
+
 def progress_bar(total: int, desc: str, unit: str, enabled: bool = True, initial: int = 0, inner: bool = False,
                  file: TextIO | None = None) -> Any:
     """A tqdm bar if ``file`` (default stderr) is a terminal; else plain lines (none for an ``inner`` bar)."""
