@@ -157,3 +157,21 @@ def test_the_unicycle_env_is_made_by_id_in_a_fresh_process():
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr
     assert done.stdout.split()[0] == "HocbfEnv"
+
+
+def test_a_second_interrupt_says_it_stops_now(capsys):
+    import os
+    import signal
+
+    from hocbf.study.interrupt import graceful_stop
+
+    with pytest.raises(KeyboardInterrupt):
+        with graceful_stop() as stop:
+            os.kill(os.getpid(), signal.SIGINT)
+            assert stop.wait(5)
+            os.kill(os.getpid(), signal.SIGINT)
+            for _ in range(100):  # the handler runs between bytecodes of this thread
+                sum(range(1000))
+    lines = capsys.readouterr().err.splitlines()
+    assert lines[0].startswith("hocbf: SIGINT: finishing the running cell(s)")
+    assert lines[1] == "hocbf: SIGINT again: stopping now; the cells finished so far are kept"
