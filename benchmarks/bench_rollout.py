@@ -36,8 +36,8 @@ def test_rollout(benchmark, fast, learned):
 
 
 def test_rollout_ensemble(benchmark):
-    """The learned rollout with the default ensemble of 5 networks (its margin is their spread, computed in
-    torch: the ensemble is not fused); target: at most 2x the single fused network's rollout."""
+    """The learned rollout with the default ensemble of 5 networks of hidden/√5 widths (its margin is their
+    spread; members and spread fused into the kernel); target: at most 2x the single fused network's rollout."""
     filt, real = experiment3(fast=True, learned=True, members=5)
     x0 = starts(N)
     _rollout(filt, real, x0)

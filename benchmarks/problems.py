@@ -67,7 +67,10 @@ def experiment3(fast: bool = False, learned: bool = False, members: int = 1,
         from hocbf.learning.mlp import MLPResidual
 
         torch.manual_seed(0)
-        model = MLPResidual.for_hocbf(cbf, members=members, hidden=hidden)
+        from hocbf.learning.trainer import member_widths
+
+        # members of hidden/√K widths, as TrainConfig.ensemble trains them (one network's budget)
+        model = MLPResidual.for_hocbf(cbf, members=members, hidden=member_widths(hidden, members))
         with torch.no_grad():  # small outputs, as a trained remainder's (an untrained one drives chaos)
             if members == 1:
                 last = [m for m in model.modules() if isinstance(m, torch.nn.Linear)][-1]

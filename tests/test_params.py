@@ -227,3 +227,35 @@ def test_per_call_params_of_a_baked_parameter_equal_autodiff():
         assert_close(got, filt._filter_autodiff(x, t))
         filt.update({"Gate.level": 1.0})
     assert float(filt.cbfs[0].barrier.level) == 1.0
+
+
+@pytest.mark.parametrize("dtype,orders,kappa,flat,nomargin", [("float64", "all", 1.5, 0.0, False),
+                                                               ("float64", "top", 0.0, 0.05, False),
+                                                               ("float32", "all", 2.0, 0.02, False),
+                                                               ("float64", "all", 1.5, 0.02, True)])
+def test_learned_ensemble_fused_equals_autodiff(dtype, orders, kappa, flat, nomargin):
+    """An ensemble's members, their spread, the trust fade and the margin κ·min(s, FADE·level), in the kernel."""
+    def make(cbf):
+        torch.manual_seed(1)
+        model = MLPResidual.for_hocbf(cbf, hidden=(16, 12), dtype=dtype, orders=orders, members=3)
+        g = torch.Generator().manual_seed(1)
+        x = 2 * torch.randn(64, 3, generator=g, dtype=torch.float64)
+        res = 0.3 + 0.2 * torch.randn(64, 2, generator=g, dtype=torch.float64)
+        model.set_standardization(x, torch.rand(64, generator=g, dtype=torch.float64),
+                                  torch.randn(64, 1, generator=g, dtype=torch.float64), res)
+        model.kappa.fill_(kappa)
+        model.margin.fill_(flat)
+        # a trust level between the states' spreads: some rows trusted, some faded, some fully off the data
+        model.spread_floor.fill_(0.01)
+        s = model.uncertainty(*states(45))
+        model.trust_level.fill_(float(s.min() * s.max() / 2) ** 0.5)
+        return model.without_margin() if nomargin else model
+    filt = moving_filter(residual=make)
+    fast = compile_filter(filt)
+    assert fast._compiled.spec.networks and "fused into the kernel" in fast.describe()
+    assert "r" not in fast._compiled.spec.arguments
+    x, t = states(45)
+    res = filt.residuals[0].model if nomargin else filt.residuals[0]
+    lam = res.trust(res.uncertainty(x, t))
+    assert bool((lam == 1).any() and (lam == 0).any() and ((lam > 0) & (lam < 1)).any())  # every branch is met
+    assert_close(fast.filter(x, t), filt.filter(x, t), 1e-9 if dtype == "float64" else 1e-4)

@@ -107,8 +107,10 @@ def c_source(spec: StepSpec, step: Traced, rk4: Traced | None = None) -> str:
 
     columns = {}
     for j, net in enumerate(spec.networks):
+        ensemble = isinstance(net.dense, network.DenseEnsemble)
+        out, width = (f"R{j}", len(net.dense.columns)) if ensemble else (f"O{j}", c_network_width(net))
         for c, (kind, v) in enumerate(net.dense.columns):
-            columns[net.offset + c] = f"O{j}[s * {c_network_width(net)} + {int(v)}]" if kind == "o" else repr(v)
+            columns[net.offset + c] = f"{out}[s * {width} + {int(v)}]" if kind == "o" else repr(v)
 
     def load_body(name: str, j: int) -> str:
         return columns[j] if name == "r" and spec.networks else load(name, j)
@@ -178,8 +180,9 @@ void hocbf_set_threads(int n) { hocbf_threads = n > 0 ? n : 1; }
 
 
 def c_network_width(net) -> int:
-    """The padded output width of a fused network."""
-    return network.padded(net.dense.widths[-1])
+    """The padded output width of a fused network (of each member of an ensemble)."""
+    dense = net.dense.members[0] if isinstance(net.dense, network.DenseEnsemble) else net.dense
+    return network.padded(dense.widths[-1])
 
 
 def _tiled(spec: StepSpec, load: Callable[[str, int], str], body: list[str]) -> tuple[list[str], list[str]]:
@@ -187,18 +190,28 @@ def _tiled(spec: StepSpec, load: Callable[[str, int], str], body: list[str]) -> 
     head = [network.C_SOURCE]
     loop = [f"    for (int64_t i0 = 0; i0 < B; i0 += {network.TILE}) {{",
             f"        const int64_t nt = B - i0 < {network.TILE} ? B - i0 : {network.TILE};"]
-    features, offset = [], 0
+    features, calls, offset = [], [], 0
     for j, net in enumerate(spec.networks):
-        source, k_in, n_out, offset = network.c_network(j, net.dense, offset)
-        head.append(source)
-        loop += [f"        double Z{j}[{network.TILE * k_in}] __attribute__((aligned(64))) = {{0}};",
-                 f"        double O{j}[{network.TILE * n_out}] __attribute__((aligned(64)));"]
+        ensemble = isinstance(net.dense, network.DenseEnsemble)
+        members = net.dense.members if ensemble else [net.dense]
+        names = [f"{j}_{k}" for k in range(len(members))] if ensemble else [str(j)]
+        for name, member in zip(names, members):
+            source, k_in, n_out, offset = network.c_network(name, member, offset)
+            head.append(source)
+            loop.append(f"        double O{name}[{network.TILE * n_out}] __attribute__((aligned(64)));")
+            calls.append(f"        hocbf_net{name}(ns, Z{j}, O{name}, w);")
+        loop.append(f"        double Z{j}[{network.TILE * k_in}] __attribute__((aligned(64))) = {{0}};")
+        if ensemble:  # the members' outputs combined into the residual's row (`network.c_ensemble`)
+            head.append(network.c_ensemble(j, net.dense, n_out))
+            loop.append(f"        double R{j}[{network.TILE * len(net.dense.columns)}];")
+            calls += [f"        {{ const double* Os[{len(members)}] = {{{', '.join(f'O{n}' for n in names)}}};",
+                      f"          hocbf_ens{j}(nt, Os, R{j}); }}"]
         lines, exprs = emit_body(net.features.program, net.features.outputs["z"], "c", load, f"z{j}_")
         features += ["{", *lines, *(f"Z{j}[s * {k_in} + {c}] = {e};" for c, e in enumerate(exprs)), "}"]
     loop += ["        for (int64_t s = 0; s < nt; ++s) {", "            const int64_t i = i0 + s;",
              *("            " + line for line in features), "        }"]
     loop.append("        const int64_t ns = (nt + 3) & ~(int64_t)3;  /* whole micro-kernel blocks of 4 states */")
-    loop += [f"        hocbf_net{j}(ns, Z{j}, O{j}, w);" for j in range(len(spec.networks))]
+    loop += calls
     loop += ["        for (int64_t s = 0; s < nt; ++s) {", "            const int64_t i = i0 + s;",
              *("            " + line for line in body), "        }", "    }"]
     return head, loop

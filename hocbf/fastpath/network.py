@@ -4,9 +4,12 @@
 standardization folded into the first layer (``W/σ``, ``b − W μ/σ``) and the output scales into the
 last (``Δ = μ_out + s_out·o``, ``Σ = s_Σ·o``). The kernel then computes, per tile of `TILE`
 states, the traced features, the layers as register-blocked C loops, and the remainder row.
-`DenseResidual` is the same float64 network in torch: the reference the kernel is validated
-against (a float32 network is computed in float64, so it differs from torch's float32 forward
-by that rounding, checked at `FLOAT32_TOL`). Models it does not know stay in torch (the input ``r``).
+An ensemble (`MLPResidual` with ``members > 1``) is `DenseEnsemble`: each member a `DenseNetwork` on
+the same features, then `c_ensemble` combines them per state as `MLPResidual.forward` does (the mean
+faded by the trust ``λ(s)``, the margin ``κ·min(s, FADE·level)``). `DenseResidual` is the same float64
+network in torch: the reference the kernel is validated against (a float32 network is computed in
+float64, so it differs from torch's float32 forward by that rounding, checked at `FLOAT32_TOL`).
+Models it does not know stay in torch (the input ``r``).
 """
 from __future__ import annotations
 
@@ -46,12 +49,69 @@ class DenseNetwork:
 
 
 @dataclass
+class DenseEnsemble:
+    """``members`` `DenseNetwork` s (each ``z → [Δ_k (nd), Σ_k (m)]``, scales folded in) on one ``features``,
+    combined as `MLPResidual.forward`: chain ``weights (nd,)``, input reach ``u_bound (m,)``, the spread
+    ``floor``, the trust ``level``, ``kappa`` (0: no spread margin) and the constant margin ``flat``."""
+
+    features: Any
+    members: list[DenseNetwork]
+    relative_degree: int
+    n_delta: int
+    m: int
+    weights: np.ndarray
+    u_bound: np.ndarray
+    floor: float
+    level: float
+    kappa: float
+    flat: float
+
+    @property
+    def columns(self) -> list[tuple[str, float]]:
+        """The combined row ``[Δ (r), Σ (m), margin]``, column ``j`` at output ``j`` of `c_ensemble`."""
+        return [("o", j) for j in range(self.relative_degree + self.m + 1)]
+
+    @property
+    def activation(self) -> str:
+        return self.members[0].activation
+
+
+@dataclass
 class FusedNetwork:
     """One fused network of a kernel: its layers, its traced ``features`` and its first column of ``r``."""
 
-    dense: DenseNetwork
+    dense: DenseNetwork | DenseEnsemble
     features: Any
     offset: int
+
+
+def folded(layers: list[tuple[np.ndarray, np.ndarray]], res: Any, m: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``layers`` with ``res``'s input standardization folded into the first and its output scales into the last."""
+    mean, std = res.in_mean.double().cpu().numpy(), res.in_std.double().cpu().numpy()
+    w, b = layers[0]
+    layers[0] = (w / std, b - (w / std) @ mean)
+    scale = np.concatenate([res.out_scale.double().cpu().numpy(), res.sigma_scale.double().cpu().numpy()])
+    shift = np.concatenate([res.out_mean.double().cpu().numpy(), np.zeros(m)])
+    w, b = layers[-1]
+    layers[-1] = (w * scale[:, None], shift + scale * b)
+    return layers
+
+
+def _ensemble(res: Any, relative_degree: int, m: int, margin: bool) -> DenseEnsemble:
+    """The fused form of an ensemble `MLPResidual` (``margin``: the model's margin is on)."""
+    net = res.net
+    members = []
+    for k in range(res.members):
+        layers = [(w[k].detach().double().cpu().numpy().copy(), b[k, 0].detach().double().cpu().numpy().copy())
+                  for w, b in zip(net.weights, net.biases)]
+        members.append(DenseNetwork(res.featurize, folded(layers, res, m), res.activation,
+                                    [("o", j) for j in range(res.n_delta + m)]))
+    on = margin and res.use_margin
+    return DenseEnsemble(res.featurize, members, relative_degree, res.n_delta, m,
+                         res.chain_weights.double().cpu().numpy().copy(), res.u_bound.double().cpu().numpy().copy(),
+                         float(res.spread_floor), float(res.trust_level),
+                         float(res.kappa) if on and float(res.kappa) > 0 else 0.0,
+                         float(res.margin) if on else 0.0)
 
 
 def dense_network(res: ResidualModel, relative_degree: int, m: int) -> DenseNetwork | str:
@@ -63,21 +123,16 @@ def dense_network(res: ResidualModel, relative_degree: int, m: int) -> DenseNetw
         res, margin = res.model, False
     if type(res) is not MLPResidual:
         return f"residual {type(res).__name__} is not an MLPResidual"
-    if res.members > 1:
-        return f"an ensemble of {res.members} networks is not fused (its margin is the members' spread)"
     if res.activation not in ACTIVATIONS:
         return f"activation {res.activation!r} is not fused (only {sorted(ACTIVATIONS)})"
+    if res.members > 1:
+        with torch.no_grad():
+            return _ensemble(res, relative_degree, m, margin)
     linears = [mod for mod in res.net if isinstance(mod, torch.nn.Linear)]
     with torch.no_grad():
         layers = [(lin.weight.detach().double().cpu().numpy().copy(), lin.bias.detach().double().cpu().numpy().copy())
                   for lin in linears]
-        mean, std = res.in_mean.double().cpu().numpy(), res.in_std.double().cpu().numpy()
-        w, b = layers[0]
-        layers[0] = (w / std, b - (w / std) @ mean)
-        scale = np.concatenate([res.out_scale.double().cpu().numpy(), res.sigma_scale.double().cpu().numpy()])
-        shift = np.concatenate([res.out_mean.double().cpu().numpy(), np.zeros(m)])
-        w, b = layers[-1]
-        layers[-1] = (w * scale[:, None], shift + scale * b)
+        layers = folded(layers, res, m)
         value = float(res.margin) if (margin and res.use_margin) else 0.0
     nd = res.n_delta
     columns: list[tuple[str, float]] = [("c", 0.0)] * (relative_degree - nd) + [("o", k) for k in range(nd)]
@@ -91,7 +146,7 @@ def versions(res: ResidualModel | None) -> tuple:
     from ..learning.mlp import MLPResidual, WithoutMargin
 
     model = res.model if isinstance(res, WithoutMargin) else res
-    if type(model) is not MLPResidual or model.members > 1:
+    if type(model) is not MLPResidual:
         return ()
     return (model.use_margin, *((id(v), v._version) for v in (*model.parameters(), *model.buffers())))
 
@@ -99,22 +154,45 @@ def versions(res: ResidualModel | None) -> tuple:
 class DenseResidual(ResidualModel):
     """A `DenseNetwork` in float64 torch: ``(x, t) → Remainder`` (the fused kernel's reference)."""
 
-    def __init__(self, net: DenseNetwork, relative_degree: int, m: int) -> None:
+    def __init__(self, net: DenseNetwork | DenseEnsemble, relative_degree: int, m: int) -> None:
         super().__init__(relative_degree, m)
         self.dense = net
-        self.weights = [(torch.from_numpy(w), torch.from_numpy(b)) for w, b in net.layers]
+        nets = net.members if isinstance(net, DenseEnsemble) else [net]
+        self.weights = [[(torch.from_numpy(w), torch.from_numpy(b)) for w, b in n.layers] for n in nets]
+
+    def _outputs(self, z: Tensor, weights: list[tuple[Tensor, Tensor]]) -> Tensor:
+        act = {"tanh": torch.tanh, "relu": torch.relu, "silu": torch.nn.functional.silu}[self.dense.activation]
+        h = z
+        for i, (w, b) in enumerate(weights):
+            h = h @ w.T + b
+            if i < len(weights) - 1:
+                h = act(h)
+        return h
 
     def forward(self, x: Tensor, t: Tensor) -> Remainder:
-        h = self.dense.features(x, t).to(torch.float64)
-        act = {"tanh": torch.tanh, "relu": torch.relu, "silu": torch.nn.functional.silu}[self.dense.activation]
-        for i, (w, b) in enumerate(self.weights):
-            h = h @ w.T + b
-            if i < len(self.weights) - 1:
-                h = act(h)
+        z = self.dense.features(x, t).to(torch.float64)
+        r, m = self.relative_degree, self.control_dim
+        if isinstance(self.dense, DenseEnsemble):
+            return self._combined(torch.stack([self._outputs(z, w) for w in self.weights]))
+        h = self._outputs(z, self.weights[0])
         cols = torch.stack([h[:, int(v)] if kind == "o" else torch.full_like(h[:, 0], v)
                             for kind, v in self.dense.columns], 1)
-        r, m = self.relative_degree, self.control_dim
         return Remainder(cols[:, :r], cols[:, r:r + m], cols[:, r + m])
+
+    def _combined(self, o: Tensor) -> Remainder:
+        """`MLPResidual.forward`'s combination of the members' outputs ``o: (K, B, nd + m)``."""
+        from ..learning.ensemble import capped, spread, trust_weight
+
+        ens, f64 = self.dense, torch.float64
+        nd = ens.n_delta
+        d, sigma = o[..., :nd], o[..., nd:]
+        level = torch.tensor(ens.level, dtype=f64)
+        s = spread(d, sigma, torch.from_numpy(ens.weights), torch.from_numpy(ens.u_bound)) + ens.floor
+        lam = trust_weight(s, level)
+        d, sigma = lam[:, None] * d.mean(0), lam[:, None] * sigma.mean(0)
+        margin = ens.kappa * capped(s, level) + ens.flat
+        delta = torch.cat([d.new_zeros(d.shape[0], self.relative_degree - nd), d], -1)
+        return Remainder(delta, sigma, margin)
 
 
 def agrees(res: ResidualModel, dense: DenseResidual, x: Tensor, t: Tensor) -> str | None:
@@ -142,10 +220,15 @@ def padded_widths(net: DenseNetwork) -> list[int]:
     return [net.widths[0]] + [padded(w) for w in net.widths[1:]]
 
 
-def packed_weights(nets: list[DenseNetwork]) -> Tensor:
+def flat_members(nets: list[DenseNetwork | DenseEnsemble]) -> list[DenseNetwork]:
+    """The dense networks of ``nets`` in the kernel's order (an ensemble's members in turn)."""
+    return [member for net in nets for member in (net.members if isinstance(net, DenseEnsemble) else [net])]
+
+
+def packed_weights(nets: list[DenseNetwork | DenseEnsemble]) -> Tensor:
     """Every layer of ``nets`` as the kernel reads them: ``Wᵀ`` (in × out) then ``b``, padded, one float64 vector."""
     parts = []
-    for net in nets:
+    for net in flat_members(nets):
         widths = padded_widths(net)
         for li, (w, b) in enumerate(net.layers):
             wt = np.zeros((widths[li], widths[li + 1]))
@@ -156,7 +239,7 @@ def packed_weights(nets: list[DenseNetwork]) -> Tensor:
     return torch.from_numpy(np.concatenate(parts)).contiguous()
 
 
-def c_network(index: int, net: DenseNetwork, offset: int) -> tuple[str, int, int, int]:
+def c_network(index: int | str, net: DenseNetwork, offset: int) -> tuple[str, int, int, int]:
     """C of ``hocbf_net{index}(ns, Z: (TILE, K), O: (TILE, N), w)`` (its layers at ``w + offset``), with
     its padded input and output widths and the offset after its layers."""
     widths = padded_widths(net)
@@ -173,6 +256,39 @@ def c_network(index: int, net: DenseNetwork, offset: int) -> tuple[str, int, int
     fn = [f"static void hocbf_net{index}(int64_t ns, const double* restrict Z, double* restrict O, "
           "const double* restrict w) {", *hidden, *calls, "}"]
     return "\n".join(fn), widths[0], widths[-1], offset
+
+
+def c_ensemble(index: int, ens: DenseEnsemble, n_out: int) -> str:
+    """C of ``hocbf_ens{index}(nt, O, R)``: each state's row ``R: (TILE, r + m + 1)`` from the members' outputs
+    ``O[k]: (TILE, n_out)``, as `MLPResidual.forward` (two-pass standard deviations, ``K − 1`` in the divisor)."""
+    from ..learning.ensemble import FADE
+
+    K, nd, m, r = len(ens.members), ens.n_delta, ens.m, ens.relative_degree
+    nc = r + m + 1
+    arr = lambda v: "{" + ", ".join(repr(float(a)) for a in v) + "}"  # noqa: E731
+    lam = (f"(({FADE!r} - sp / {ens.level!r}) / {FADE - 1.0!r})" if ens.level > 0 else "1.0")
+    cap = f"fmin(sp, {FADE * ens.level!r})" if ens.level > 0 else "sp"
+    return "\n".join([
+        f"static void hocbf_ens{index}(int64_t nt, const double* const* O, double* restrict R) {{",
+        f"    static const double W[{nd}] = {arr(ens.weights)}, U[{m}] = {arr(ens.u_bound)};",
+        "    for (int64_t s = 0; s < nt; ++s) {",
+        f"        double mean[{nd + m}], wd[{K}], wm = 0.0, sp = 0.0, v, e;",
+        f"        for (int c = 0; c < {nd + m}; ++c) {{ v = 0.0; for (int k = 0; k < {K}; ++k) v += O[k][s * {n_out} + c];"
+        f" mean[c] = v / {K}.0; }}",
+        f"        for (int k = 0; k < {K}; ++k) {{ v = 0.0; for (int c = 0; c < {nd}; ++c) v += O[k][s * {n_out} + c] * W[c];"
+        " wd[k] = v; wm += v; }",
+        f"        wm /= {K}.0; v = 0.0;",
+        f"        for (int k = 0; k < {K}; ++k) {{ e = wd[k] - wm; v += e * e; }}",
+        f"        sp = sqrt(v / {K - 1}.0);",
+        f"        for (int i = 0; i < {m}; ++i) {{ v = 0.0; for (int k = 0; k < {K}; ++k) {{"
+        f" e = O[k][s * {n_out} + {nd} + i] - mean[{nd} + i]; v += e * e; }} sp += sqrt(v / {K - 1}.0) * U[i]; }}",
+        f"        sp += {ens.floor!r};",
+        f"        double lam = {lam}; lam = lam < 0.0 ? 0.0 : (lam > 1.0 ? 1.0 : lam);",
+        f"        double* restrict row = R + s * {nc};",
+        f"        for (int c = 0; c < {r - nd}; ++c) row[c] = 0.0;",
+        f"        for (int c = 0; c < {nd + m}; ++c) row[{r - nd} + c] = lam * mean[c];",
+        f"        row[{r + m}] = {ens.kappa!r} * {cap} + {ens.flat!r};",
+        "    }", "}"])
 
 
 #: the dense layer (register-blocked over 4 states × `BLOCK` columns) and the activations, compiled
