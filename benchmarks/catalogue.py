@@ -31,8 +31,8 @@ class Toward(Controller):
         self.offset = None if offset is None else torch.tensor(offset, dtype=F64)
 
     def __call__(self, x, t):
-        u = self.scale * torch.tanh(self.target - x[:, self.index])
-        return u if self.offset is None else u + self.offset
+        u = self.scale * torch.tanh(self.target.to(x.dtype) - x[:, self.index])
+        return u if self.offset is None else u + self.offset.to(x.dtype)
 
 
 # --- systems ----------------------------------------------------------------------------------------

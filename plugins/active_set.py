@@ -30,7 +30,15 @@ class ActiveSetQP(QPBackend):
     name = "active-set"
 
     def solve(self, problem: QPProblem, slack_weight: float | None = None) -> QPResult:
-        """``u: (B, m)``, ``status: (B,)``."""
+        """``u: (B, m)``, ``status: (B,)``; a float32 (or half) problem is solved in float64 and ``u`` cast back:
+        the search's tolerances (`TOL`, `DEP`) and stage 1's weight 1/ε = 1e8 need float64's digits (in float32
+        the Gram matrices of dependent rows are singular: ``lu_factor`` failed on every infeasible state)."""
+        dtype = problem.u_nom.dtype
+        if dtype != torch.float64 and dtype.is_floating_point and problem.u_nom.device.type != "mps":
+            wide = lambda t: None if t is None else t.to(torch.float64)  # noqa: E731
+            result = self.solve(QPProblem(*(wide(t) for t in (problem.u_nom, problem.A, problem.b, problem.lb,
+                                                               problem.ub))), slack_weight)
+            return QPResult(u=result.u.to(dtype), status=result.status)
         k = problem.u_nom
         A, b = problem.A.to(k), problem.b.to(k)
         (B, q, m) = A.shape

@@ -61,3 +61,20 @@ def test_the_catalogue_has_the_problems_the_issue_names():
     for name in ("arm-linalg-solve", "acc-newtons", "planar-quadrotor", "quadrotor-3d-rotation", "bicycle",
                  "cart-pole", "mask-assignment", "logsumexp-smooth-min", "inplace-h", "inplace-f-degree-2"):
         assert name in CATALOGUE
+
+
+@pytest.mark.parametrize("name", ["planar-quadrotor", "obstacle-in-box", "acc-newtons"])
+def test_float32_multi_row_filters_solve_infeasible_states(name):
+    """float32 states (torch's default dtype) on multi-row filters with infeasible states: no LinAlgError, float32
+    out, and ``u`` near the float64 filter's (the active-set QP runs in float64 and casts back)."""
+    filt, states = CATALOGUE[name]()
+    x, t = states(64, seed=1)
+    x = 3 * x  # many states outside the safe set: relaxed QPs
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        wide = filt.filter(x, t)
+        out = filt.filter(x.float(), t.float())
+    assert out.u.dtype == torch.float32 and int((out.status != OPTIMAL).sum()) > 0
+    lb, ub = filt.system.bounds(x)
+    scale = 1 + torch.maximum(lb.abs(), ub.abs()).max()
+    assert float((out.u.double() - wide.u).abs().max()) <= 1e-3 * float(scale)
