@@ -41,3 +41,12 @@ def test_math_md_states_the_least_violation_constants_of_the_code():
     assert math.isclose(_power(text, r"\rho"), weight)
     steps = {1: "one proximal step"}[qp.REFINE_STEPS]
     assert steps in text
+
+
+def test_the_readme_names_every_entry_point_group():
+    from hocbf.registry import GROUPS
+
+    readme = (DOCS.parent / "README.md").read_text()
+    para = readme[readme.index("through entry points (groups"):][:400]
+    named = re.findall(r"`hocbf\.(\w+)`", para.split(":")[0])
+    assert named == list(GROUPS)
