@@ -37,7 +37,7 @@ from typing import Literal
 import torch
 from torch import Tensor
 
-from .errors import ConfigError, InfeasibleError
+from .errors import ConfigError, InfeasibleError, NonFiniteError
 
 OPTIMAL = 0
 RELAXED = 1
@@ -100,10 +100,33 @@ class QPResult:
         return int((self.status != OPTIMAL).sum())
 
 
+#: a row whose largest entry lies in this range has a sum of squares that neither overflows nor underflows
+SAFE_ROW = (1e-100, 1e100)
+
+
 def row_norms(A: Tensor) -> Tensor:
-    """``‖a_j‖`` per row, ``(B, q)``; 1 for a zero row."""
-    norm = torch.linalg.vector_norm(A, dim=-1)
-    return torch.where(norm > 0, norm, torch.ones_like(norm))
+    """``‖a_j‖`` per row, ``(B, q)``; 1 for a zero row. Scaled (``s‖a/s‖``, ``s = max |a_i|``) where the plain
+    sum of squares would overflow or underflow, so that a row scaled by any ``S`` keeps its direction."""
+    plain = torch.linalg.vector_norm(A, dim=-1)
+    big = A.abs().amax(-1) if A.shape[-1] else plain
+    odd = (big > 0) & torch.isfinite(big) & ((big < SAFE_ROW[0]) | (big > SAFE_ROW[1]))
+    if bool(odd.any()):
+        s = torch.where(odd, big, torch.ones_like(big))
+        plain = torch.where(odd, s * torch.linalg.vector_norm(A / s[..., None], dim=-1), plain)
+    return torch.where(plain > 0, plain, torch.ones_like(plain))
+
+
+def check_finite(problem: QPProblem) -> None:
+    """A `NonFiniteError` naming the first state whose ``k`` or ``A`` is NaN/inf or whose ``b`` is NaN: a NaN
+    passes a QP solver as ``u = nan``, or as a box corner that breaks the constraint, with status OPTIMAL."""
+    B = problem.batch
+    bad = ~(torch.isfinite(problem.u_nom.detach()).all(1) & torch.isfinite(problem.A.detach()).reshape(B, -1).all(1)
+            & ~torch.isnan(problem.b.detach()).any(1))
+    if bool(bad.any()):
+        i = int(torch.nonzero(bad)[0])
+        raise NonFiniteError(f"safety-filter QP of state {i} ({int(bad.sum())} of {B}) has NaN/inf data: "
+                             f"u_nominal = {problem.u_nom[i].tolist()}, A = {problem.A[i].tolist()}, "
+                             f"b = {problem.b[i].tolist()}")
 
 
 def violation(problem: QPProblem, u: Tensor) -> Tensor:
@@ -113,7 +136,8 @@ def violation(problem: QPProblem, u: Tensor) -> Tensor:
 
 def too_many_rows(solver: QPBackend, q: int) -> str | None:
     """The error for a backend that takes fewer rows than ``q`` (``None`` when it takes them): the one check
-    of the row limit, made by `QPBackend.__call__` (and by `SafetyFilter` for a backend of its own kind)."""
+    of the row limit, made when a `SafetyFilter` chooses its backend (`hocbf.solver_choice.choose_solver`) and by
+    `QPBackend.__call__` for a backend called on its own."""
     limit = getattr(solver, "max_constraints", None)
     if limit is None or q <= limit:
         return None
@@ -155,6 +179,7 @@ class QPBackend(ABC):
         error = too_many_rows(self, problem.num_constraints)
         if error:
             raise ConfigError(error)
+        check_finite(problem)
         norm = row_norms(problem.A)
         unit = replace(problem, A=problem.A / norm[..., None], b=problem.b / norm.to(problem.b))
         if self.policy == "slack":

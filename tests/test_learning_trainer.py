@@ -81,7 +81,7 @@ def test_deterministic_under_the_seed():
         assert torch.equal(pa, pb)
     assert a.margins == b.margins and a.rmse == b.rmse
     assert np.array_equal(a.buffer.rows()["x"].numpy(), b.buffer.rows()["x"].numpy())
-    c = train_residuals(real, filt, unicycle_starts, TrainConfig(**{**cfg.to_dict(), "seed": 1}), goal=GOAL)
+    c = train_residuals(real, filt, unicycle_starts, cfg.model_copy(update={"seed": 1}), goal=GOAL)
     assert not torch.equal(next(c.residuals[0].net.parameters()), next(a.residuals[0].net.parameters()))
     assert torch.get_num_threads() >= 1 and not torch.are_deterministic_algorithms_enabled()  # restored
 
@@ -91,12 +91,32 @@ def test_config_errors_name_the_field():
                        ({"margin": "ensemble"}, "margin"), ({"margin_quantile": 1.5}, "margin_quantile"),
                        ({"rounds": 50}, "rounds"), ({"diff_method": "spline"}, "diff_method"),
                        ({"calib_fraction": 0.0}, "calib_fraction")]:
-        with pytest.raises(ConfigError, match=field):
+        with pytest.raises(ConfigError, match=rf"^\[train\] {field} \(TrainConfig\.{field}\) "):
             TrainConfig(**bad)
-    assert TrainConfig(**TrainConfig(hidden=[64]).to_dict()) == TrainConfig(hidden=(64,))
+    assert TrainConfig(**TrainConfig(hidden=[64]).model_dump(mode="json")) == TrainConfig(hidden=(64,))
+
+
+def test_train_config_is_a_pydantic_model():
+    """Keywords build it (a whole float, as a sweep gives, is an integer); it is frozen; a misspelt keyword is a
+    named error; the plain dict a checkpoint keeps rebuilds it."""
+    cfg = TrainConfig(epochs=2.0, seed=np.int64(3), lr=1)
+    assert (cfg.epochs, cfg.seed, cfg.lr) == (2, 3, 1.0) and type(cfg.epochs) is int and type(cfg.lr) is float
+    with pytest.raises(ValueError):
+        cfg.epochs = 5
+    assert cfg.model_copy(update={"epochs": 5}).epochs == 5 and cfg.epochs == 2
+    with pytest.raises(ConfigError, match="unknown setting 'epoch' \\(did you mean 'epochs'\\?\\)"):
+        TrainConfig(epoch=3)
+    for bad in ("3", True, 1.5, None):
+        with pytest.raises(ConfigError, match="TrainConfig.trajectories"):
+            TrainConfig(trajectories=bad)
+    stored = {**TrainConfig().model_dump(mode="json"), "hidden": [32, 32]}  # as fit_log's checkpoint extra holds it
+    assert TrainConfig(**stored).hidden == (32, 32)
+    from hocbf.learning.trainer import TrainConfig as FromTrainer
+
+    assert hocbf.TrainConfig is TrainConfig is FromTrainer
 
 
 def test_margin_policy_is_checked():
-    with pytest.raises(ConfigError, match="TrainConfig.margin_policy must be one of \\('warn', 'raise'\\)"):
+    with pytest.raises(ConfigError, match=r"\(TrainConfig.margin_policy\) must be one of \('warn', 'raise'\)"):
         TrainConfig(margin_policy="ignore")
-    assert TrainConfig(margin_policy="raise").to_dict()["margin_policy"] == "raise"
+    assert TrainConfig(margin_policy="raise").model_dump()["margin_policy"] == "raise"

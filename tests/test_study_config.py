@@ -170,13 +170,43 @@ def test_unknown_system_names_file(tmp_path):
 
 def test_train_keys_follow_train_config(tmp_path):
     message = error_of(tmp_path, BASE + "\n[train]\nepoch = 3\n")
-    assert " train.epoch: unknown key" in message and "epochs" in message
+    assert " train.epoch: unknown key (did you mean 'epochs'?); [train] takes trajectories, " in message
+    assert "orders" not in message and "margin," not in message  # set per method
     message = error_of(tmp_path, BASE + '\n[train]\nepochs = "many"\n')
-    assert " train.epochs: must be int" in message
+    assert " train.epochs: must be an integer >= 1, got 'many'" in message
     message = error_of(tmp_path, BASE + '\n[train]\norders = "top"\n')
     assert " train.orders: is set per method" in message
     config = load_study(write(tmp_path, BASE + "\n[train]\nhidden = [8, 8]\nlr = 1\n"))
     assert config.train == {"hidden": (8, 8), "lr": 1.0}
+
+
+@pytest.mark.parametrize("line, blamed", [
+    ("ensemble = 0", "train.ensemble: must be an integer >= 1 (the ensemble size), got 0"),
+    ("margin_kappa = 0.0", "train.margin_kappa: must be a number > 0"),
+    ("calib_rollouts = -1", "train.calib_rollouts: must be an integer >= 0"),
+    ("history = 1.5", "train.history: must be an integer >= 0"),
+    ('margin_policy = "ignore"', "train.margin_policy: must be one of ('warn', 'raise'), got 'ignore'"),
+    ("hidden = []", "train.hidden: must be a non-empty list of widths >= 1"),
+    ("progress = 1", "train.progress: must be true or false"),
+    ('margin = "off"', "train.margin: is set per method"),
+])
+def test_train_values_are_trainconfig_errors_at_their_line(tmp_path, line, blamed):
+    """[train] is `TrainConfig` in the schema: its checks run at load and name the file, the line and the key."""
+    text = BASE + f"\n[train]\nepochs = 2\n{line}\n"
+    message = error_of(tmp_path, text)
+    assert f"study.toml:{len(text.splitlines())}: {blamed}" in message, message
+    with pytest.raises(ConfigError, match="\\[quick\\]|--quick"):  # [quick] train is checked the same way
+        load_study(write(tmp_path, BASE + f"\n[quick]\ntrain = {{ {line} }}\n"))
+
+
+def test_the_train_table_is_trainconfig():
+    from hocbf.learning import TrainConfig
+    from hocbf.study.schema import TrainTable, json_schema
+
+    assert issubclass(TrainTable, TrainConfig)
+    shown = json_schema()["$defs"]["TrainTable"]["properties"]
+    assert set(shown) == set(TrainConfig.model_fields) - {"orders", "margin"}
+    assert shown["ensemble"]["minimum"] == 1 and shown["activation"]["enum"]
 
 
 def test_quick_overrides_and_errors(tmp_path):
@@ -232,6 +262,8 @@ def test_parse_study_from_dict_names_source():
 def test_study_checks_train_settings_before_running(tmp_path):
     from hocbf.study import Study
 
-    path = write(tmp_path, BASE + "\n[train]\ntrajectories = 2\nrounds = 3\n")
-    with pytest.raises(ConfigError, match=rf"{re.escape(str(path))}: \[train\]: .*rounds"):
+    text = BASE + "\n[train]\ntrajectories = 2\nrounds = 3\n"
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError, match=rf"{re.escape(str(path))}:{len(text.splitlines())}: train.rounds: "
+                                          r"cannot exceed trajectories \(2\), got 3"):
         Study.from_file(path)

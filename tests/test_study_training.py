@@ -57,5 +57,6 @@ def test_several_devices_that_would_rerun_the_study_are_refused(train):
 
 
 def test_train_device_keys_are_typed():
-    with pytest.raises(ConfigError, match=r"devices.toml: train.devices: must be int \| str, got \[0, 1\]"):
+    with pytest.raises(ConfigError, match=r'devices.toml: train.devices: must be an integer, "auto" or a list such '
+                                          r'as "0,1", got \[0, 1\]'):
         study(devices=[0, 1])

@@ -36,8 +36,14 @@ def _clip(v: float, lo: float, hi: float) -> float:
 
 def solve_row(k: Sequence[float], a: Sequence[float], b: float, lb: Sequence[float], ub: Sequence[float],
               rho: float) -> tuple[list[float], float, list[float]]:
-    """One constraint, any ``m``: ``(u, status, slack)`` as `ClosedFormQP` (Python floats); ``rho <= 0``: least-violation."""
-    m = len(k)
+    """One constraint, any ``m``: ``(u, status, slack)`` as `ClosedFormQP` (Python floats); ``rho <= 0``: least-violation.
+
+    The row is first scaled by a power of two (exact) to ``max |a_i|`` in [0.5, 1), as ``hocbf_qp_row``: the
+    same constraint, whose sums of squares neither overflow nor underflow, at any scale of ``(a, b)``."""
+    m, a_raw, b_raw = len(k), a, b
+    amax = max((abs(v) for v in a_raw), default=0.0)
+    e = math.frexp(amax)[1] if 0 < amax < math.inf else 0
+    a, b = [math.ldexp(v, -e) for v in a_raw], math.ldexp(b_raw, -e)
     best = 0.0
     for i in range(m):
         corner = 0.0 if a[i] == 0 else (ub[i] if a[i] > 0 else lb[i])
@@ -46,7 +52,7 @@ def solve_row(k: Sequence[float], a: Sequence[float], b: float, lb: Sequence[flo
     norm2 = sum(v * v for v in a) or 1.0
     if not feasible and rho <= 0:
         u = [ub[i] if a[i] > 0 else lb[i] if a[i] < 0 else _clip(k[i], lb[i], ub[i]) for i in range(m)]
-        return u, 1.0, [max(b - sum(a[i] * u[i] for i in range(m)), 0.0)]
+        return u, 1.0, [max(b_raw - sum(a_raw[i] * u[i] for i in range(m)), 0.0)]
     inv_rho = 0.0 if feasible else norm2 / rho
     enter, leave = [math.inf] * m, [math.inf] * m
     for i in range(m):
@@ -66,7 +72,7 @@ def solve_row(k: Sequence[float], a: Sequence[float], b: float, lb: Sequence[flo
     slope = inv_rho + sum(a[i] * a[i] for i in range(m) if enter[i] <= ts[j] < leave[i])
     lam = max(ts[j] + ((b - g[j]) / slope if slope > 0 else 0.0), 0.0)
     u = [_clip(k[i] + lam * a[i], lb[i], ub[i]) for i in range(m)]
-    viol = 0.0 if feasible else max(b - sum(a[i] * u[i] for i in range(m)), 0.0)
+    viol = 0.0 if feasible else max(b_raw - sum(a_raw[i] * u[i] for i in range(m)), 0.0)
     return u, 0.0 if feasible else 1.0, [viol]
 
 

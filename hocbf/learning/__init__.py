@@ -17,7 +17,7 @@ _EXPORTS = {
     "ReplayDataModule": "datamodule",
     "ExplorationNoise": "exploration",
     "calibrate_margin": "margin", "constraint_errors": "margin", "conformal_quantile": "margin",
-    "TrainConfig": "trainer", "TrainResult": "trainer", "train_residuals": "trainer", "fit_residual": "trainer",
+    "TrainConfig": "config", "TrainResult": "trainer", "train_residuals": "trainer", "fit_residual": "trainer",
     "save_residuals": "checkpoint", "load_residuals": "checkpoint", "save_residual": "checkpoint",
     "load_residual": "checkpoint",
     "fit_log": "fit", "read_log": "fit",

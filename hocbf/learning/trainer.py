@@ -15,7 +15,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -25,149 +25,20 @@ from torch import Tensor
 from hocbf.chain import HOCBF
 from hocbf.errors import ConfigError
 from hocbf.plant import Plant, simulate_plant
-from hocbf.residual import ORDERS
 from hocbf.safety_filter import SafetyFilter
 from hocbf.simulate import simulate
 from hocbf.system import System
 
 from .buffer import ReplayBuffer
-from .ensemble import FLOOR, TRUST_FACTOR, TRUST_QUANTILE, check_members
+from .config import TrainConfig
+from .ensemble import FLOOR, TRUST_FACTOR, TRUST_QUANTILE
 from .exploration import ExplorationNoise, input_scale
-from .margin import POLICIES, SCOPES, margin_calibration
+from .margin import margin_calibration
 from .history import HistoryResidual
-from .mlp import ACTIVATIONS, DTYPES, MLPResidual
+from .mlp import MLPResidual
 from .noise import barrier_noise, declared_noise
-from .targets import AUTO, METHODS, Differentiator, differentiate
+from .targets import differentiate
 from .trust import Finding, model_checks, model_findings
-
-MARGINS = ("conformal", "off")
-
-
-@dataclass
-class TrainConfig:
-    """Settings of a residual training (the defaults are the paper's experiment: 40 trajectories, 2×200 tanh).
-
-    Rollouts: ``trajectories`` in ``rounds`` batches of at most ``steps`` steps of ``dt``, with
-    ``exploration_std`` Gaussian noise on the nominal control, times each input's half-range where the
-    system has an input box (`input_scale`); a rollout's rows stop where it got away (`kept_steps`). Fitting: ``epochs`` per round over
-    the whole buffer (more on a small buffer, to make at least ``min_steps`` optimizer steps),
-    ``batch_size``, Adam (``lr``, ``weight_decay``) with a cosine decay to
-    ``lr·min_lr_ratio``. Targets: ``diff_method`` (``"central"``/``"savgol"``), ``diff_step``,
-    ``diff_window`` (savgol half-width, or ``"auto"``, the default: chosen from the noise level),
-    ``diff_degree``. Margin: ``"conformal"`` (calibrated at ``margin_quantile`` on
-    the ``margin_near`` fraction of held-out rows nearest the boundary, per trajectory or per row by
-    ``margin_scope``) or ``"off"`` (the paper);
-    ``calib_fraction`` of the trajectories are held out for the RMSE, and for the margin unless
-    ``calib_rollouts > 0`` (default 20): that many fresh rollouts under the final filter, after the last round,
-    calibrate it (20 scores reach the 95% quantile's coverage; runs from one filter are exchangeable, runs
-    of earlier rounds' filters are not). ``ensemble = K > 1``
-    (default 5) trains ``K`` networks of ``hidden/√K`` widths each (`member_widths`: the budget of one
-    network of ``hidden``) whose spread makes the margin locally adaptive (``κ·s(x)``, ``κ``
-    calibrated, or fixed by ``margin_kappa > 0``) and turns the remainder off where the data is thin
-    (`hocbf.learning.ensemble`); ``ensemble = 1`` is one network with a constant margin. ``history = k > 0``: the
-    residual also takes the last ``k`` measured states and inputs (`HistoryResidual`). Lightning:
-    ``accelerator`` (``"cpu"``, ``"auto"``, …), ``devices``, ``strategy``, ``progress`` (bar);
-    ``num_threads`` torch threads while training (``None``: leave as is).
-    """
-
-    trajectories: int = 40
-    rounds: int = 4
-    steps: int = 1000
-    dt: float = 0.2
-    exploration_std: float = 0.3
-    hidden: tuple[int, ...] = (200, 200)
-    activation: str = "tanh"
-    dtype: str = "float32"
-    epochs: int = 20
-    min_steps: int = 300
-    batch_size: int = 1024
-    lr: float = 5e-3
-    weight_decay: float = 0.0
-    min_lr_ratio: float = 0.01
-    orders: str = "all"
-    margin: str = "conformal"
-    margin_quantile: float = 0.95
-    margin_near: float = 0.25
-    margin_scope: str = "trajectory"
-    margin_policy: str = "warn"
-    calib_fraction: float = 0.25
-    calib_rollouts: int = 20
-    ensemble: int = 5
-    margin_kappa: float | None = None
-    diff_method: str = "central"
-    diff_step: int = 1
-    diff_window: int | str | None = AUTO
-    diff_degree: int | None = None
-    history: int = 0
-    capacity: int = 1_000_000
-    seed: int = 0
-    accelerator: str = "cpu"
-    devices: int | str = 1
-    strategy: str = "auto"
-    num_threads: int | None = 1
-    progress: bool = False
-
-    def __post_init__(self) -> None:
-        self.hidden = tuple(int(w) for w in self.hidden)
-        positive_ints = ("trajectories", "rounds", "steps", "epochs", "min_steps", "batch_size", "capacity")
-        for name in positive_ints:
-            value = getattr(self, name)
-            if isinstance(value, bool) or int(value) != value or value < 1:
-                raise ConfigError(f"TrainConfig.{name} must be an integer >= 1, got {value!r}")
-        rollouts = self.calib_rollouts
-        if isinstance(rollouts, bool) or not isinstance(rollouts, (int, float)) or int(rollouts) != rollouts or rollouts < 0:
-            raise ConfigError(f"[train] calib_rollouts (TrainConfig.calib_rollouts) must be an integer >= 0 (0: "
-                              f"calibrate on the held-out share of the training rounds), got {rollouts!r}")
-        self.calib_rollouts = int(rollouts)
-        past = self.history
-        if isinstance(past, bool) or not isinstance(past, (int, float)) or int(past) != past or past < 0:
-            raise ConfigError(f"[train] history (TrainConfig.history) must be an integer >= 0 (the past measured "
-                              f"states and inputs the residual takes), got {past!r}")
-        self.history = int(past)
-        self.ensemble = check_members(self.ensemble)
-        kappa = self.margin_kappa
-        if kappa is not None and (isinstance(kappa, bool) or not isinstance(kappa, (int, float))
-                                  or not math.isfinite(kappa) or kappa <= 0):
-            raise ConfigError(f"[train] margin_kappa (TrainConfig.margin_kappa) must be a finite number > 0 (the "
-                              f"margin is κ times the ensemble's spread), or absent to calibrate it; got {kappa!r}")
-        if self.rounds > self.trajectories:
-            raise ConfigError(f"TrainConfig.rounds ({self.rounds}) cannot exceed trajectories ({self.trajectories})")
-        for name in ("dt", "lr"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"TrainConfig.{name} must be > 0, got {getattr(self, name)!r}")
-        for name in ("exploration_std", "weight_decay"):
-            if not getattr(self, name) >= 0:
-                raise ConfigError(f"TrainConfig.{name} must be >= 0, got {getattr(self, name)!r}")
-        checks: list[tuple[str, bool, str]] = [
-            ("orders", self.orders in ORDERS, f"one of {ORDERS}"),
-            ("margin", self.margin in MARGINS, f"one of {MARGINS}"),
-            ("margin_scope", self.margin_scope in SCOPES, f"one of {SCOPES}"),
-            ("margin_policy", self.margin_policy in POLICIES, f"one of {POLICIES}"),
-            ("diff_method", self.diff_method in METHODS, f"one of {METHODS}"),
-            ("activation", self.activation in ACTIVATIONS, f"one of {sorted(ACTIVATIONS)}"),
-            ("dtype", self.dtype in DTYPES, f"one of {sorted(DTYPES)}"),
-            ("margin_quantile", 0 < self.margin_quantile < 1, "in (0, 1)"),
-            ("margin_near", 0 < self.margin_near <= 1, "in (0, 1]"),
-            ("calib_fraction", 0 < self.calib_fraction < 1, "in (0, 1): held-out trajectories are needed "
-                                                            "for the RMSE and the margin"),
-            ("min_lr_ratio", 0 <= self.min_lr_ratio <= 1, "in [0, 1]"),
-            ("hidden", len(self.hidden) >= 1 and min(self.hidden) >= 1, "a non-empty list of widths >= 1"),
-            ("num_threads", self.num_threads is None or int(self.num_threads) >= 1, "None or >= 1"),
-        ]
-        for name, ok, want in checks:
-            if not ok:
-                raise ConfigError(f"TrainConfig.{name} must be {want}, got {getattr(self, name)!r}")
-        self.differentiator()  # validates step/window/degree
-
-    def differentiator(self) -> Differentiator:
-        """The target differentiation settings."""
-        return Differentiator(self.diff_method, self.diff_step, self.diff_window, self.diff_degree)
-
-    def to_dict(self) -> dict[str, Any]:
-        """The settings as a plain dict (``TrainConfig(**d)`` rebuilds it)."""
-        out = asdict(self)
-        out["hidden"] = list(self.hidden)
-        return out
 
 
 @dataclass

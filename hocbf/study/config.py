@@ -7,7 +7,6 @@ them); what needs a plugin (the system's parameters) is checked here once ``[stu
 from __future__ import annotations
 
 import copy
-import difflib
 import hashlib
 import importlib
 import importlib.util
@@ -24,26 +23,22 @@ from typing import Any
 from pydantic import ValidationError
 
 from ..errors import ConfigError
-from .annotations import annotation_name, field_types, fits
-from .schema import (BarrierSpec, EvaluationSpec, ExecutorSpec, GoalSpec, IntegrationSpec, PlantSpec, PlotSpec,
-                     PluginSpec, SamplerSpec, SolverSpec, StudyFile, SweepSpec, SystemSpec)
+from .schema import (METHOD_TRAIN_KEYS, BarrierSpec, EvaluationSpec, ExecutorSpec, GoalSpec, IntegrationSpec,
+                     PlantSpec, PlotSpec, PluginSpec, SamplerSpec, SolverSpec, StudyFile, SweepSpec, SystemSpec,
+                     TrainTable)
 from .config_errors import config_error, located
 
 __all__ = ["BarrierSpec", "Cell", "EvaluationSpec", "ExecutorSpec", "GoalSpec", "IntegrationSpec", "PlotSpec",
            "PluginSpec", "SamplerSpec", "Scenario", "SolverSpec", "StudyConfig", "SystemSpec", "apply_quick",
            "import_modules", "load_study", "parse_study"]
 
-#: what ``--quick`` changes when the study file has no ``[quick]`` table (train keys that the
-#: installed TrainConfig lacks are dropped)
+#: what ``--quick`` changes when the study file has no ``[quick]`` table
 DEFAULT_QUICK: dict[str, Any] = {
     "max_cells": 2,
     "train": {"trajectories": 2, "rounds": 1, "steps": 25, "epochs": 2, "min_steps": 10},
     "evaluation": {"starts": 4},
     "integration": {"steps": 40},
 }
-
-#: [train] keys the study sets itself: per method (orders, margin)
-METHOD_TRAIN_KEYS = ("orders", "margin")
 
 #: top-level tables that say how to run the study, not what it computes: left out of the fingerprint
 RUN_TABLES = ("executor",)
@@ -162,9 +157,6 @@ def validate(raw: Mapping[str, Any], source: str, text: str | None = None, note:
 def apply_quick(raw: Mapping[str, Any], source: str, text: str | None = None) -> dict[str, Any]:
     """The study dict with ``[quick]`` (or `DEFAULT_QUICK`) merged into its tables."""
     over = copy.deepcopy(DEFAULT_QUICK)
-    fields = train_fields()
-    if fields is not None:
-        over["train"] = {k: v for k, v in over["train"].items() if k in fields}
     quick = raw.get("quick")
     if quick is not None:
         if not isinstance(quick, dict):
@@ -179,15 +171,6 @@ def apply_quick(raw: Mapping[str, Any], source: str, text: str | None = None) ->
             merged[key] = {**merged.get(key, {}), **over[key]}
     merged["__max_cells__"] = over.get("max_cells")
     return merged
-
-
-def train_fields() -> dict[str, Any] | None:
-    """The fields of `hocbf.learning.TrainConfig` with their annotations (``None`` if not installed)."""
-    try:
-        from ..learning import TrainConfig
-    except ImportError:
-        return None
-    return field_types(TrainConfig)
 
 
 def import_modules(names: Sequence[str], folder: str | Path | None, source: str = "study",
@@ -257,7 +240,7 @@ def _parse(raw: dict[str, Any], source: str, text: str | None, note: str, import
     found = [*_resolve(imports, Path.cwd()), *_resolve(file.study.imports, folder)]
     import_modules(imports, Path.cwd(), source, "--import")
     import_modules(file.study.imports, folder, source)
-    train = _train(file.train, source, text)
+    train = file.train.model_dump(exclude_unset=True)  # what the file sets (checked as TrainConfig fields)
     scenarios = tuple(Scenario(s.name, s.barriers) for s in file.sweep.scenarios) if file.sweep else ()
     cells, axes = _cells(file.sweep, file.system, source, text, file.plant)
     if file.max_cells is not None:
@@ -269,39 +252,6 @@ def _parse(raw: dict[str, Any], source: str, text: str | None, note: str, import
                        integration=file.integration, solver=file.solver, train=train, evaluation=file.evaluation,
                        scenarios=scenarios, cells=cells, axes=axes, plot=file.plot, executor=executor,
                        imports=tuple(found), text=text, plant=file.plant)
-
-
-def _train(table: dict[str, Any], source: str, text: str | None) -> dict[str, Any]:
-    fields = train_fields()
-    out: dict[str, Any] = {}
-    for key, value in table.items():
-        if key in METHOD_TRAIN_KEYS:
-            raise located(source, text, ["train", key], "is set per method (learned, learned-nomargin: orders = "
-                                                        '"all"; learned-top: orders = "top", no margin); remove it')
-        if fields is None:  # the learning package is not installed: checked when training starts
-            out[key] = value
-            continue
-        if key not in fields:
-            known = [k for k in fields if k not in METHOD_TRAIN_KEYS]
-            near = difflib.get_close_matches(key, known, n=1)
-            hint = f" (did you mean {near[0]!r}?)" if near else ""
-            raise located(source, text, ["train", key], f"unknown key{hint}; [train] takes the fields of "
-                                                        f"hocbf.learning.TrainConfig: {', '.join(known)}")
-        ok, converted = fits(value, fields[key])
-        if ok and not _finite(converted):
-            raise located(source, text, ["train", key], f"must be finite, got {value!r}")
-        if not ok:
-            raise located(source, text, ["train", key], f"must be {annotation_name(fields[key])}, got {value!r}")
-        out[key] = converted
-    return out
-
-
-def _finite(value: Any) -> bool:
-    if isinstance(value, float):
-        return value == value and abs(value) != float("inf")
-    if isinstance(value, (tuple, list)):
-        return all(_finite(v) for v in value)
-    return True
 
 
 #: the prefix of a sweep key that sets a ``[plant]`` field (``plant.noise_std``) or a plant parameter
@@ -324,9 +274,8 @@ def _cells(sweep: SweepSpec | None, system: SystemSpec, source: str, text: str |
 
     def check(path: list[str | int], key: str, values: Sequence[Any] = ()) -> None:
         if key.startswith(TRAIN_PREFIX):
-            fields = train_fields()
             field = key[len(TRAIN_PREFIX):]
-            if field in METHOD_TRAIN_KEYS or (fields is not None and field not in fields):
+            if field in METHOD_TRAIN_KEYS or field not in TrainTable.model_fields:
                 raise located(source, text, [*path, key], f"is not a [train] field that a cell may set (the fields "
                                                           f"of hocbf.learning.TrainConfig but orders and margin)")
             return

@@ -10,7 +10,7 @@ from typing import Any
 from pydantic import BaseModel, ValidationError
 
 from ..errors import ConfigError
-from .schema import StudyFile, type_name
+from .schema import StudyFile, keys, type_name
 
 Loc = tuple[str | int, ...]
 
@@ -128,7 +128,7 @@ def problem(error: dict[str, Any], raw: Any) -> tuple[list[str | int], str]:
         return path, message
     if kind == "extra_forbidden":
         key = path[-1] if path else error["loc"][-1]
-        known = [k for k, f in model.model_fields.items() if not (f.alias or "").startswith("__")]
+        known = list(keys(model))
         near = difflib.get_close_matches(str(key), known, n=1)
         hint = f" (did you mean {near[0]!r}?)" if near else ""
         where = f"[{key_path(path[:-1])}]" if path[:-1] else "the top level"

@@ -9,7 +9,7 @@ from ..plant import ModelPlant, Plant, check_dims, wrap
 from ..registry import make_plant
 from ..system import System
 from .config import PLANT_PREFIX, TRAIN_PREFIX, Cell, StudyConfig
-from .schema import PLANT_WRAPPERS, PlantSpec
+from .schema import PLANT_WRAPPERS, PlantSpec, TrainTable
 
 #: why an ``oracle`` row has no numbers on a plant without a model
 NO_MODEL = "not run: plant {name!r} has no model (the oracle filter needs the real dynamics)"
@@ -45,9 +45,8 @@ def axis_default(config: StudyConfig, axis: str) -> float | str:
         key = axis[len(TRAIN_PREFIX):]
         if key in config.train:
             return config.train[key]
-        from .config import train_fields  # the TrainConfig default
-        from ..learning import TrainConfig
-        value = getattr(TrainConfig(), key, math.nan) if train_fields() is not None else math.nan
+        field = TrainTable.model_fields.get(key)  # the TrainConfig default
+        value = field.default if field is not None else math.nan
         return value if isinstance(value, (str, int, float)) and value is not None else math.nan
     if not axis.startswith(PLANT_PREFIX):
         return float(config.system.params.get(axis, math.nan))

@@ -257,11 +257,7 @@ class Study:
                 continue
             checked.add(cell.scenario)
             for training in needed:
-                try:
-                    train_config(scene, training)
-                except ImportError:
-                    raise ConfigError(f"{self.config.source}: methods {list(self.config.evaluation.methods)} need "
-                                      "hocbf.learning, which is not installed") from None
+                train_config(scene, training)
 
     def _check_cell(self, scene: Scene) -> None:
         """The real system of the cell gives finite dynamics at the starts; not every start is unsafe."""

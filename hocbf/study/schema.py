@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, StrictBool, Stri
 from pydantic.json_schema import SkipJsonSchema, WithJsonSchema
 
 from ..errors import ConfigError
+from ..learning.config import TrainConfig
 
 Float = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 Int = StrictInt
@@ -401,6 +402,31 @@ class ExecutorTable(Table):
         return self
 
 
+#: [train] keys the study sets itself: per method (`hocbf.study.methods`)
+METHOD_TRAIN_KEYS = ("orders", "margin")
+
+
+def _without_method_keys(schema: dict[str, Any]) -> None:
+    for key in METHOD_TRAIN_KEYS:
+        schema["properties"].pop(key)
+
+
+class TrainTable(TrainConfig):
+    """``[train]``: the fields of `hocbf.learning.TrainConfig` but ``orders`` and ``margin`` (set per method);
+    ``dt``, ``steps`` and ``seed`` are the study's (``[integration]``, ``[study]``) unless given here."""
+
+    model_config = ConfigDict(json_schema_extra=_without_method_keys)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _per_method(cls, data: Any) -> Any:
+        for key in METHOD_TRAIN_KEYS:
+            if isinstance(data, dict) and key in data:
+                raise ValueError(f'@{key}: is set per method (learned, learned-nomargin: orders = "all"; '
+                                 'learned-top: orders = "top", no margin); remove it')
+        return data
+
+
 class QuickTable(Table):
     """``[quick]``: what ``--quick`` changes: partial ``[train]``, ``[evaluation]``, ``[integration]``."""
 
@@ -422,8 +448,8 @@ class StudyFile(Table):
     sampler: SamplerSpec
     integration: IntegrationSpec
     solver: SolverSpec = Field(default_factory=SolverSpec)
-    train: dict[str, Any] = Field(default_factory=dict, description="any field of hocbf.learning.TrainConfig "
-                                                                    "(orders and margin: set per method)")
+    train: TrainTable = Field(default_factory=TrainTable, description="the fields of hocbf.learning.TrainConfig "
+                                                                      "(orders and margin: set per method)")
     evaluation: EvaluationSpec
     plant: PlantSpec | None = Field(None, description="absent: the model plant (the sweep's system, RK4)")
     sweep: SweepSpec | None = Field(None, description="absent: one cell, the nominal system")
@@ -443,11 +469,12 @@ class StudyFile(Table):
 
 
 #: the tables of a study file in the order the docs list them
-TABLES: dict[str, type[Table]] = {
+TABLES: dict[str, type[BaseModel]] = {
     "study": StudyTable, "system": SystemSpec, "barriers": BarrierSpec, "controller": PluginSpec,
     "goal": GoalSpec, "sampler": SamplerSpec, "integration": IntegrationSpec, "solver": SolverSpec,
-    "evaluation": EvaluationSpec, "plant": PlantSpec, "sweep": SweepSpec, "sweep.cells": CellTable,
-    "sweep.scenarios": ScenarioTable, "plot": PlotSpec, "executor": ExecutorTable, "quick": QuickTable,
+    "train": TrainTable, "evaluation": EvaluationSpec, "plant": PlantSpec, "sweep": SweepSpec,
+    "sweep.cells": CellTable, "sweep.scenarios": ScenarioTable, "plot": PlotSpec, "executor": ExecutorTable,
+    "quick": QuickTable,
 }
 ARRAYS = ("barriers", "sweep.scenarios")
 
@@ -488,6 +515,12 @@ def type_name(annotation: Any) -> str:
     return {float: "a number", int: "an integer", str: "a string", bool: "true or false"}.get(annotation, "a value")
 
 
+def keys(model: type[BaseModel]) -> dict[str, Any]:
+    """The fields of ``model`` that a study file may write (those its JSON Schema shows)."""
+    shown = model.model_json_schema(by_alias=False).get("properties", {})
+    return {k: f for k, f in model.model_fields.items() if k in shown}
+
+
 def _default(field: Any) -> str:
     if field.is_required():
         return "required"
@@ -508,7 +541,7 @@ def reference_markdown() -> str:
     lines = ["| key | type | default | meaning |", "| --- | --- | --- | --- |"]
     for table, model in TABLES.items():
         header = f"[[{table}]]" if table in ARRAYS else f"[{table}]"
-        for key, field in model.model_fields.items():
+        for key, field in keys(model).items():
             kind = type_name(field.annotation)
             lines.append(f"| `{header} {key}` | {kind} | {_default(field)} | {field.description or ''} |")
     return "\n".join(lines) + "\n"

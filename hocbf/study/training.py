@@ -46,23 +46,18 @@ def train_config(scene: Scene, training: Training) -> Any:
     from ..learning import TrainConfig
 
     config = scene.config
-    fields = {f.name for f in dataclasses.fields(TrainConfig)}
-    defaults = {"dt": config.integration.dt, "steps": config.integration.steps, "seed": config.seed,
-                "progress": False}
-    settings = {k: v for k, v in defaults.items() if k in fields}
-    unknown = sorted(set(config.train) - fields)
-    if unknown:  # the study was loaded before hocbf.learning could check it
-        raise ConfigError(f"{config.source}: train.{unknown[0]}: unknown key; [train] takes the fields of "
-                          f"hocbf.learning.TrainConfig: {', '.join(sorted(fields))}")
-    settings.update(config.train)
-    settings.update(train_changes(scene.cell))  # a sweep's train.<field> of this cell
+    settings = {"dt": config.integration.dt, "steps": config.integration.steps, "seed": config.seed,
+                "progress": False, **config.train}  # [train] was checked when the study was loaded
+    changes = train_changes(scene.cell)  # a sweep's train.<field> of this cell
+    settings.update(changes)
     if "diff_method" not in settings and _noisy(scene):
         settings["diff_method"] = "savgol"  # noisy measurements: Savitzky-Golay, its window from the noise level
     settings.update(orders=training.orders, margin=training.margin)
     try:
         train_cfg = TrainConfig(**settings)
     except ConfigError as exc:
-        raise ConfigError(f"{config.source}: [train]: {exc}") from exc
+        where = f"sweep cell {scene.cell.name!r}" if changes else "[train]"
+        raise ConfigError(f"{config.source}: {where}: {exc}") from exc
     _check_devices(train_cfg, config)
     _check_memory(train_cfg, scene)
     _check_launch(train_cfg, config.source)
@@ -84,7 +79,7 @@ ACCELERATORS = ("cpu", "gpu", "cuda", "mps", "tpu", "hpu", "auto")
 def _check_memory(cfg: Any, scene: Scene) -> None:
     """Refuse a ``[train]`` whose buffer or network would not fit this machine's memory (before allocating)."""
     n, m, r = scene.nominal.state_dim, scene.nominal.control_dim, max(c.relative_degree for c in scene.cbfs)
-    rows, past = min(cfg.trajectories * cfg.steps, cfg.capacity), getattr(cfg, "history", 0) * (n + m)
+    rows, past = min(cfg.trajectories * cfg.steps, cfg.capacity), cfg.history * (n + m)
     refuse_huge(scene.config, rows * (2 * n + m + 2 * r + 4 + past) * 8 * len(scene.cbfs),
                 {"train.trajectories": cfg.trajectories,
                  ("train.steps" if "steps" in scene.config.train else "integration.steps"): cfg.steps},
@@ -97,17 +92,14 @@ def _check_memory(cfg: Any, scene: Scene) -> None:
 
 def _strategies() -> list[str]:
     """The strategy names Lightning knows (``"auto"`` and its registry)."""
-    try:
-        from lightning.pytorch.strategies import StrategyRegistry
-    except ImportError:
-        return []
+    from lightning.pytorch.strategies import StrategyRegistry
+
     return ["auto", *StrategyRegistry.available_strategies()]
 
 
 def _check_devices(cfg: Any, config: Any) -> None:
     """``accelerator``, ``devices`` and ``strategy`` of ``[train]`` checked now, not when training starts."""
-    accelerator, devices, strategy = (getattr(cfg, k, d) for k, d in
-                                      (("accelerator", "cpu"), ("devices", 1), ("strategy", "auto")))
+    accelerator, devices, strategy = cfg.accelerator, cfg.devices, cfg.strategy
     if accelerator not in ACCELERATORS:
         near = difflib.get_close_matches(str(accelerator), ACCELERATORS, n=1)
         hint = f" (did you mean {near[0]!r}?)" if near else ""
@@ -119,7 +111,7 @@ def _check_devices(cfg: Any, config: Any) -> None:
         raise config.error(["train", "devices"], f'must be an integer >= 1, -1 (all), "auto" or a list such as '
                                                  f'"0,1", got {devices!r}')
     known = _strategies()
-    if known and strategy not in known:
+    if strategy not in known:
         near = difflib.get_close_matches(strategy, known, n=1)
         hint = f" (did you mean {near[0]!r}?)" if near else ""
         raise config.error(["train", "strategy"], f"unknown Lightning strategy {strategy!r}{hint}; the strategies: "
@@ -128,7 +120,7 @@ def _check_devices(cfg: Any, config: Any) -> None:
 
 def _check_launch(cfg: Any, source: str) -> None:
     """Refuse several devices under a Lightning strategy that starts its ranks by re-running the command."""
-    strategy, devices = str(getattr(cfg, "strategy", "auto")), getattr(cfg, "devices", 1)
+    strategy, devices = cfg.strategy, cfg.devices
     one = devices in (1, "1") or (isinstance(devices, str) and "," in devices
                                   and len([d for d in devices.split(",") if d.strip()]) == 1)
     if one or any(word in strategy for word in SPAWNING):

@@ -3,8 +3,16 @@
 #define HOCBF_REL_TOL 1e-12
 /* one constraint a.u >= b, any m: ClosedFormQP. rho > 0: the slack policy on the unit-normal row
    (weight rho/|a|^2 on the raw one); rho <= 0: least-violation (the box corner maximizing a.u) */
-HOCBF_UNUSED static void hocbf_qp_row(int m, const double* k, const double* a, double b, const double* lb,
+HOCBF_UNUSED static void hocbf_qp_row(int m, const double* k, const double* a_raw, double b_raw, const double* lb,
                          const double* ub, double rho, double* u, double* slack, double* status) {
+    /* the row scaled by a power of two (exact) to max |a_i| in [0.5, 1): the same constraint, whose sums of
+       squares neither overflow nor underflow and whose tolerances are in the units of u, at any scale */
+    double amax = 0.0, a[m];
+    for (int i = 0; i < m; ++i) amax = hocbf_max(amax, fabs(a_raw[i]));
+    int e = 0;
+    if (amax > 0 && isfinite(amax)) frexp(amax, &e);
+    for (int i = 0; i < m; ++i) a[i] = ldexp(a_raw[i], -e);
+    double b = ldexp(b_raw, -e);
     double best = 0.0;
     for (int i = 0; i < m; ++i) {
         double corner = a[i] > 0 ? ub[i] : lb[i];
@@ -17,10 +25,10 @@ HOCBF_UNUSED static void hocbf_qp_row(int m, const double* k, const double* a, d
     for (int i = 0; i < m; ++i) norm2 += a[i] * a[i];
     if (norm2 == 0) norm2 = 1.0;
     if (!feasible && rho <= 0) {  /* least-violation: exact */
-        double viol = b;
+        double viol = b_raw;
         for (int i = 0; i < m; ++i) {
             u[i] = a[i] > 0 ? ub[i] : a[i] < 0 ? lb[i] : hocbf_min(hocbf_max(k[i], lb[i]), ub[i]);
-            viol -= a[i] * u[i];
+            viol -= a_raw[i] * u[i];
         }
         slack[0] = hocbf_max(viol, 0.0);
         *status = 1.0;
@@ -66,8 +74,8 @@ HOCBF_UNUSED static void hocbf_qp_row(int m, const double* k, const double* a, d
     double step = slope > 0 ? (b - g[j]) / slope : 0.0;
     double lam = hocbf_max(t[j] + step, 0.0);
     for (int i = 0; i < m; ++i) u[i] = hocbf_min(hocbf_max(k[i] + lam * a[i], lb[i]), ub[i]);
-    double viol = b;
-    for (int i = 0; i < m; ++i) viol -= a[i] * u[i];
+    double viol = b_raw;
+    for (int i = 0; i < m; ++i) viol -= a_raw[i] * u[i];
     slack[0] = feasible ? 0.0 : hocbf_max(viol, 0.0);
     *status = feasible ? 0.0 : 1.0;
 }

@@ -338,12 +338,27 @@ static int hocbf_box_infeasible(int m, int q, const double *A, const double *b, 
     return 0;
 }
 
-__attribute__((unused)) static int hocbf_dense_qp(int m, int q, const double *k, const double *A, const double *b,
-                          const double *lb, const double *ub, int policy, double rho,
+/* rows whose largest entry lies outside [1e-100, 1e100], scaled by a power of two (exact) to [0.5, 1): the
+   same constraints, whose sums of squares neither overflow nor underflow; the other rows as they are */
+static void hocbf_dense_scale(int m, int q, const double *A, const double *b, double *As, double *bs) {
+    for (int j = 0; j < q; ++j) {
+        double amax = 0.0;
+        for (int i = 0; i < m; ++i) amax = fmax(amax, fabs(A[j * m + i]));
+        int e = 0;
+        if (amax > 0 && isfinite(amax) && (amax < 1e-100 || amax > 1e100)) frexp(amax, &e);
+        for (int i = 0; i < m; ++i) As[j * m + i] = ldexp(A[j * m + i], -e);
+        bs[j] = ldexp(b[j], -e);
+    }
+}
+
+__attribute__((unused)) static int hocbf_dense_qp(int m, int q, const double *k, const double *A_raw,
+                          const double *b_raw, const double *lb, const double *ub, int policy, double rho,
                           double *u, double *viol) {
     double An[HOCBF_QP_MAXQ * HOCBF_QP_MAXM], bn[HOCBF_QP_MAXQ], norm[HOCBF_QP_MAXQ];
+    double A[HOCBF_QP_MAXQ * HOCBF_QP_MAXM] = {0}, b[HOCBF_QP_MAXQ] = {0};  /* zeroed: gcc cannot see the scaling fills them */
     int V[HOCBF_QP_MAXQ], warm;
     signed char bs[HOCBF_QP_MAXM];
+    hocbf_dense_scale(m, q, A_raw, b_raw, A, b);
     int status = hocbf_box_infeasible(m, q, A, b, lb, ub) ? 2 : hocbf_dense_hard(m, q, k, A, b, lb, ub, u, 0, 0);
     if (status == 2) {
         for (int j = 0; j < q; ++j) {  /* rows of unit normal; a zero row keeps its b */
@@ -374,8 +389,8 @@ __attribute__((unused)) static int hocbf_dense_qp(int m, int q, const double *k,
     }
     for (int i = 0; i < m; ++i) u[i] = fmin(fmax(u[i], lb[i]), ub[i]);  /* the box to rounding */
     for (int j = 0; j < q; ++j) {
-        double v = b[j];
-        for (int i = 0; i < m; ++i) v -= A[j * m + i] * u[i];
+        double v = b_raw[j];
+        for (int i = 0; i < m; ++i) v -= A_raw[j * m + i] * u[i];
         viol[j] = status == 0 ? 0.0 : fmax(v, 0.0);
     }
     return status;
