@@ -10,6 +10,9 @@ from pathlib import Path
 
 from .errors import ConfigError, HocbfError
 
+#: ``hocbf train-policy --steps``'s default: `hocbf.envs.train.DEFAULT_STEPS` (kept here, so that the help needs no
+#: gymnasium import; a test holds the two equal)
+TRAIN_STEPS = 100_000
 #: the help's description (plain text, no markup)
 DESCRIPTION = ("Safety filters with learned high-order control barrier functions: run a study file, plot its "
                "figures, fit residuals to a robot log, list the plugins, or start a study for a new system.")
@@ -185,9 +188,13 @@ def _train_policy(args: argparse.Namespace) -> int:
         raise ConfigError(str(exc)) from exc
 
     _import_now(args, args.study)
+    from .envs.train import load_callback
+
     steps = DEFAULT_STEPS if args.steps is None else args.steps
+    callbacks = [load_callback(spec) for spec in args.callback]
     report = train_policy(args.study, out=args.out, algo=args.algo, steps=steps, seed=args.seed,
-                          shield=args.shield, cell=args.cell, progress=not args.no_progress)
+                          shield=args.shield, cell=args.cell, progress=not args.no_progress, callbacks=callbacks,
+                          log=args.log, log_formats=args.log_format)
     print(report.summary())
     reached, safe = goal_rate(args.study, report.path, report.algo, cell=args.cell)
     print(f"{report.path}: deterministic, unfiltered, from the study's evaluation starts: goal reached "
@@ -287,13 +294,21 @@ def parser() -> argparse.ArgumentParser:
                                                 "env, for [controller] name = \"policy\" (extra rl)")
     train.add_argument("study", help="the study file whose system, goal, starts, dt and steps make the env")
     train.add_argument("--algo", choices=("TRPO", "PPO"), default="TRPO", help="the algorithm (default TRPO)")
-    train.add_argument("--steps", type=int, help="environment steps (default: hocbf.envs.train.DEFAULT_STEPS)")
+    train.add_argument("--steps", type=int, default=TRAIN_STEPS,
+                       help=f"environment steps (default {TRAIN_STEPS})")
     train.add_argument("--out", default="policy.zip", help="the policy file to write (default: policy.zip)")
     train.add_argument("--seed", type=int, default=0, help="the seed: the same seed gives the same policy (default 0)")
     train.add_argument("--cell", help="train on this sweep cell's plant (default: the nominal model)")
     train.add_argument("--shield", action="store_true",
                        help="train inside SafetyFilterWrapper: the study's nominal filter shields exploration")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
+    train.add_argument("--log", metavar="DIR", help="SB3's training log into DIR (progress.csv; see --log-format)")
+    train.add_argument("--log-format", nargs="+", default=["csv"], metavar="FORMAT",
+                       help="formats of --log: csv, tensorboard (event files for tensorboard --logdir DIR), json, "
+                            "log, stdout (default csv)")
+    train.add_argument("--callback", action="append", default=[], metavar="MODULE:NAME",
+                       help="an SB3 callback to run during training (repeatable): a BaseCallback subclass or "
+                            "factory; MODULE may be a file given with --import")
     _import_option(train, "the study file")
     train.set_defaults(func=_train_policy)
 

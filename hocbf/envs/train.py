@@ -3,8 +3,10 @@ optionally shielded by the study's nominal safety filter."""
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -86,11 +88,55 @@ def make_callback(report: TrainReport, total: int, progress: bool):
     return Recorder()
 
 
+#: the formats of SB3's logger (``stable_baselines3.common.logger.configure``)
+LOG_FORMATS = ("stdout", "csv", "json", "log", "tensorboard")
+
+
+def check_log_formats(formats: Sequence[str]) -> list[str]:
+    """``formats`` if SB3 writes each (tensorboard: if installed), else a `ConfigError` naming the bad one."""
+    for fmt in formats:
+        if fmt not in LOG_FORMATS:
+            raise ConfigError(f"--log-format {fmt!r}: SB3's logger writes {', '.join(LOG_FORMATS)}")
+    if "tensorboard" in formats:
+        try:
+            import torch.utils.tensorboard  # noqa: F401
+        except ImportError:
+            raise ConfigError("--log-format tensorboard needs the tensorboard package: pip install tensorboard") \
+                from None
+    return list(formats)
+
+
+def load_callback(spec: str) -> Any:
+    """The SB3 callback ``MODULE:NAME`` names (a ``BaseCallback`` subclass or factory, called with no argument,
+    or an instance); a `ConfigError` naming what is missing."""
+    import importlib
+
+    module, _, name = spec.partition(":")
+    if not module or not name:
+        raise ConfigError(f"--callback {spec!r}: give MODULE:NAME, e.g. my_callbacks:StopOnGoal")
+    try:
+        obj = getattr(importlib.import_module(module), name)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(f"--callback {spec!r}: {type(exc).__name__}: {exc} (add --import MODULE for a file)") \
+            from None
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    callback = obj if isinstance(obj, BaseCallback) else obj()
+    if not isinstance(callback, BaseCallback):
+        raise ConfigError(f"--callback {spec!r} gave a {type(callback).__name__}, not an SB3 BaseCallback")
+    return callback
+
+
 def train_policy(study: str | Path, out: str | Path = "policy.zip", algo: str = "TRPO", steps: int = DEFAULT_STEPS,
                  seed: int = 0, shield: bool = False, cell: str | None = None, reward: Reward | None = None,
-                 progress: bool = True, quick: bool = False) -> TrainReport:
+                 progress: bool = True, quick: bool = False, callbacks: Sequence[Any] = (),
+                 log: str | Path | None = None, log_formats: Sequence[str] = ("csv",)) -> TrainReport:
     """Train on ``from_study(study, cell)`` (inside `SafetyFilterWrapper` of the study's nominal filter when
-    ``shield``), save the model to ``out``; seeded: the same arguments give the same policy (one thread)."""
+    ``shield``), save the model to ``out``; seeded: the same arguments give the same policy (one thread).
+
+    ``callbacks``: SB3 callbacks (``BaseCallback``) run beside the report's recorder; ``log``: a folder for SB3's
+    logger in ``log_formats`` (any of `LOG_FORMATS`: ``csv`` writes ``progress.csv``, ``tensorboard`` event
+    files for ``tensorboard --logdir``)."""
     import torch
     from stable_baselines3.common.env_util import make_vec_env
 
@@ -118,7 +164,14 @@ def train_policy(study: str | Path, out: str | Path = "policy.zip", algo: str = 
         total = -(-steps // n_steps) * n_steps  # sb3 collects whole rollouts of n_steps
         model = cls("MlpPolicy", venv, seed=seed, n_steps=n_steps, batch_size=min(128, n_steps),
                     policy_kwargs={"net_arch": list(NET_ARCH)}, device="cpu", verbose=0)
-        model.learn(total_timesteps=steps, callback=make_callback(report, total, progress))
+        if log is not None:
+            from stable_baselines3.common.logger import configure
+
+            model.set_logger(configure(str(log), check_log_formats(log_formats)))
+        from stable_baselines3.common.callbacks import CallbackList
+
+        model.learn(total_timesteps=steps, callback=CallbackList([make_callback(report, total, progress),
+                                                                   *callbacks]))
         report.steps = int(model.num_timesteps)
         out.parent.mkdir(parents=True, exist_ok=True)
         model.save(out)
