@@ -10,14 +10,17 @@ import ctypes
 import dataclasses
 import multiprocessing
 import os
+import shutil
 import signal
 import socket
 import sys
+import tempfile
 import threading
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Generator, Sequence
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
 from typing import Any, TypeVar
 
 import torch
@@ -74,8 +77,9 @@ class LocalExecutor(Executor):
         ctx = multiprocessing.get_context("spawn")
         pool = ProcessPoolExecutor(max_workers=min(self.workers, len(cells)), mp_context=ctx,
                                    initializer=worker_init, initargs=(os.getpid(),))
+        running = Path(tempfile.mkdtemp(prefix="hocbf-cells-"))  # worker pid -> the cell it runs (`_tracked`)
         try:
-            index = {pool.submit(task, config, cell, False): cell.index for cell in cells}
+            index = {pool.submit(_tracked, task, running, config, cell, False): cell.index for cell in cells}
             cells_by = {cell.index: cell for cell in cells}
             pending = set(index)
             while pending:
@@ -86,14 +90,58 @@ class LocalExecutor(Executor):
                     if future.cancelled():
                         continue
                     if isinstance(future.exception(), BrokenProcessPool):
+                        dead = dead_cells(running) or [index[future]]
+                        names = " or ".join(repr(cells_by[i].name) for i in dead if i in cells_by)
                         raise WorkerDied(f"a worker process died (killed, or out of memory) while running cell "
-                                         f"{cells_by[index[future]].name!r}; the cells finished before are kept: "
-                                         "--resume runs the rest") from None
+                                         f"{names}; the cells finished before are kept: --resume runs the rest"
+                                         ) from None
                     yield future.result()
         except BaseException:
             kill_workers(pool)
             raise
+        finally:
+            shutil.rmtree(running, ignore_errors=True)
         pool.shutdown(wait=True)
+
+
+def _tracked(task: CellTask[R], running: Path, config: StudyConfig, cell: Cell, progress: bool) -> R:
+    """``task(config, cell, progress)`` in a worker, with ``running/<pid>`` naming the cell while it runs (so that
+    a worker that dies is blamed on its own cell, not on the first one the broken pool failed)."""
+    mark = running / str(os.getpid())
+    mark.write_text(str(cell.index))
+    try:
+        return task(config, cell, progress)
+    finally:
+        mark.unlink(missing_ok=True)
+
+
+def dead_cells(running: Path) -> list[int]:
+    """The indices of the cells whose worker process is gone (its mark left behind, the process dead)."""
+    dead = []
+    for mark in sorted(running.iterdir()) if running.is_dir() else []:
+        try:
+            pid, cell = int(mark.name), int(mark.read_text())
+        except (OSError, ValueError):
+            continue
+        if not _alive(pid):
+            dead.append(cell)
+    return dead
+
+
+def _alive(pid: int) -> bool:
+    """Whether process ``pid`` runs (a zombie, dead but not yet reaped, does not)."""
+    if Path("/proc/self/stat").exists():  # Linux: the state letter after the command name
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+        except (OSError, IndexError):
+            return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass
+    return True
 
 
 class RayExecutor(Executor):
