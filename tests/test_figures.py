@@ -175,3 +175,21 @@ def test_a_second_interrupt_says_it_stops_now(capsys):
     lines = capsys.readouterr().err.splitlines()
     assert lines[0].startswith("hocbf: SIGINT: finishing the running cell(s)")
     assert lines[1] == "hocbf: SIGINT again: stopping now; the cells finished so far are kept"
+
+
+def test_coinciding_violation_markers_stay_visible(box_circle_run, tmp_path, monkeypatch):
+    config, _ = plots.load_run(box_circle_run)
+    cell = config.cells[0]
+    arrays = copy.deepcopy(plots.trajectories_of(box_circle_run, cell))
+    for method in ("nominal", "oracle"):  # both dip below zero where none does
+        arrays[method]["h"] = arrays["none"]["h"].copy()
+        arrays[method]["min_h"] = arrays["none"]["min_h"].copy()
+        arrays[method]["steps"] = arrays["none"]["steps"].copy()
+    seen = {}
+    monkeypatch.setattr(plots, "_save", lambda fig, path, formats: seen.setdefault("fig", fig) and [])
+    plots.plot_h(config, cell, arrays, tmp_path / "h", ("png",))
+    marks = sorted((line for line in seen["fig"].axes[0].get_lines() if line.get_marker() == "X"),
+                   key=lambda line: line.get_zorder())
+    assert len(marks) == 3
+    sizes = [line.get_markersize() for line in marks]
+    assert sizes == sorted(sizes, reverse=True) and len(set(sizes)) == 3  # the one on top is the smallest

@@ -3,10 +3,11 @@ obstacles (the paper's Figs. 2-6), ``h(t)`` per method (Fig. 7b), safe rate vs u
 style (palette, labels, fonts) is `hocbf.study.style`."""
 from __future__ import annotations
 
+import contextlib
 import copy
 import re
 import zipfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import matplotlib
@@ -55,13 +56,17 @@ def check_formats(formats: Sequence[str]) -> tuple[str, ...]:
 
 
 def _save(fig: plt.Figure, path: Path, formats: Sequence[str]) -> list[Path]:
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """``path.FMT`` for each format, each written atomically (a failed write leaves no partial figure)."""
     written = []
-    for fmt in formats:
-        target = path.parent / f"{path.name}.{fmt}"
-        fig.savefig(target, bbox_inches="tight")
-        written.append(target)
-    plt.close(fig)
+    try:
+        for fmt in formats:
+            target = path.parent / f"{path.name}.{fmt}"
+            results.atomic_write(target, lambda fh, fmt=fmt: fig.savefig(fh, format=fmt, bbox_inches="tight"))
+            written.append(target)
+            for journal in _JOURNALS:  # recorded even if the next format fails
+                journal.append(target)
+    finally:
+        plt.close(fig)
     return written
 
 
@@ -453,8 +458,9 @@ def plot_h(config: StudyConfig, cell: Cell, arrays: Arrays, path: Path,
                 ax.plot(a["t"][:last], h, color=s["color"], ls=s["ls"], lw=lw, alpha=0.9, label=method,
                         zorder=2 + k)
                 j = first_violation(a, i)
-                if j is not None:
-                    ax.plot(a["t"][j], h[j], "X", color=s["color"], mec="k", mew=0.6, ms=7, zorder=10)
+                if j is not None:  # each later method's marker smaller, on top: coinciding ones show as rings
+                    ax.plot(a["t"][j], h[j], "X", color=s["color"], mec="k", mew=0.6,
+                            ms=5.0 + 1.4 * (len(methods) - 1 - k), zorder=10 + k)
             ax.axhline(0.0, color="k", lw=0.8, zorder=1)
             ax.set_title(f"start {i}")
             ax.set_xlabel(st.time_label(system))
@@ -591,15 +597,33 @@ def plot_run(out: Path, formats: Sequence[str] = ("png", "pdf"), imports: Sequen
     config, table = load_run(out, imports)
     figures, written = out / "figures", []
     slugs = cell_slugs(config.cells)
-    for cell in config.cells:
-        arrays = trajectories_of(out, cell)
-        if not arrays:
-            continue
-        name = slugs[cell.index]
-        draw = plot_trajectories if _plane(config) else plot_states
-        written += draw(config, cell, arrays, figures / f"trajectories-{name}", formats, table)
-        if any("h" in a for a in arrays.values()):
-            written += plot_h(config, cell, arrays, figures / f"h-{name}", formats)
-    written += plot_safe_rate(config, table, figures / "safe-rate", formats)
-    results.record_figures(out, written)  # a fresh run deletes them
+    with recorded(out, written):
+        for cell in config.cells:
+            arrays = trajectories_of(out, cell)
+            if not arrays:
+                continue
+            name = slugs[cell.index]
+            draw = plot_trajectories if _plane(config) else plot_states
+            written += draw(config, cell, arrays, figures / f"trajectories-{name}", formats, table)
+            if any("h" in a for a in arrays.values()):
+                written += plot_h(config, cell, arrays, figures / f"h-{name}", formats)
+        written += plot_safe_rate(config, table, figures / "safe-rate", formats)
     return written
+
+
+#: the figures `_save` wrote inside each open `recorded` block
+_JOURNALS: list[list[Path]] = []
+
+
+@contextlib.contextmanager
+def recorded(out: Path, written: list[Path]) -> Iterator[None]:
+    """Record the figures in ``written`` (and every one `_save` wrote meanwhile) in the manifest when the block
+    ends, also when it fails: every figure written is one a fresh run deletes, none a foreign file to the next."""
+    journal: list[Path] = []
+    _JOURNALS.append(journal)
+    try:
+        yield
+    finally:
+        _JOURNALS.remove(journal)
+        if written or journal:
+            results.record_figures(out, [*written, *journal])
