@@ -12,9 +12,10 @@ from __future__ import annotations
 
 from .cbuild import BuildError, cache_dir, compiler
 from ..errors import FastPathWarning
+from .explain import explain
 from .filter import FastFilter, accelerate, compile_filter
 from .program import TraceError
 from .threads import get_threads, set_threads
 
 __all__ = ["BuildError", "FastFilter", "FastPathWarning", "TraceError", "accelerate", "cache_dir",
-           "compile_filter", "compiler", "get_threads", "set_threads"]
+           "compile_filter", "compiler", "explain", "get_threads", "set_threads"]

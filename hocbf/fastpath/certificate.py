@@ -33,7 +33,8 @@ def _stationarity(d: np.ndarray, G: np.ndarray) -> float:
 
 def residual_one(k: np.ndarray, A: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.ndarray, u: np.ndarray,
                  relaxed: bool, rho: float = 0.0, tol: float = CERTIFICATE_TOL) -> float:
-    """The certificate residual of one state (``A: (q, m)``; ``rho > 0``: the ``slack`` policy's weight)."""
+    """The certificate residual of one state (``A: (q, m)``); a ``relaxed`` one (the hard QP infeasible) by the
+    least violation's optimality, or by the ``slack`` policy's where ``rho > 0`` (its weight)."""
     norm = np.linalg.norm(A, axis=1)
     norm = np.where(norm > 0, norm, 1.0)
     An, bn = A / norm[:, None], b / norm
@@ -47,7 +48,7 @@ def residual_one(k: np.ndarray, A: np.ndarray, b: np.ndarray, lb: np.ndarray, ub
     at_lb, at_ub = u - lb <= tol * scale, ub - u <= tol * scale
     m = len(u)
     box_normals = np.vstack([np.eye(m)[at_lb], -np.eye(m)[at_ub]])
-    if rho > 0 or relaxed:
+    if relaxed:
         g = An.T @ v  # minus the gradient of ½‖v‖² (stage 1), or of the slack penalty over ρ
         if rho > 0:  # u − k − ρ A_nᵀ v in the box's normal cone
             d = (u - k) - rho * g

@@ -31,6 +31,7 @@ from .plan import EXACT_SOLVERS, Backend, Kernel, QPMode, baked_values, build_ke
 from .result import FusedResult, raise_if_infeasible
 from .rollout import FusedStep, fused_step
 from .program import TraceError
+from .explain import fix_for
 from .validate import disagreement
 
 if TYPE_CHECKING:
@@ -40,6 +41,39 @@ if TYPE_CHECKING:
 
 #: the most states the Python backend filters one by one (more go to the autodiff filter)
 PYTHON_MAX_BATCH = 64
+#: why a trace failed, by what it was traced from (`_verdict_key`): a new filter of the same components does not
+#: repeat a failing trace (about 1 s)
+_FAILED_TRACES: dict[tuple, str] = {}
+
+
+def _fingerprint(obj: object, depth: int = 3) -> tuple:
+    """``obj``'s type and its attributes' values, recursively (tensors of up to 64 entries by value, larger ones
+    and objects ``depth`` levels down by id): equal for equal components, so a verdict is shared only by them."""
+    if isinstance(obj, torch.Tensor):
+        return (tuple(obj.shape), tuple(obj.flatten().tolist())) if obj.numel() <= 64 else ("id", id(obj))
+    if isinstance(obj, (int, float, str, bool, type(None))):
+        return (obj,)
+    if isinstance(obj, (tuple, list)):
+        return (type(obj), tuple(_fingerprint(v, depth) for v in obj))
+    if isinstance(obj, dict):
+        return (dict, tuple((str(k), _fingerprint(v, depth)) for k, v in sorted(obj.items(), key=lambda kv: str(kv[0]))))
+    if depth <= 0 or not hasattr(obj, "__dict__"):
+        return ("id", id(obj))
+    return (type(obj), tuple((name, _fingerprint(value, depth - 1)) for name, value in sorted(vars(obj).items())))
+
+
+def _verdict_key(source: SafetyFilter, given: bool, qp_mode: str, backend: str) -> tuple | None:
+    """What a trace's verdict depends on, by value (``None``: no key, never cached)."""
+    try:
+        system = source.system
+        key = (given, qp_mode, backend, _fingerprint(system), tuple(system._params.items()), system.control_bounds,
+                tuple((_fingerprint(c.barrier), tuple(c.c), c.relative_degree) for c in source.cbfs),
+                _fingerprint(source.controller), tuple(type(r) for r in source.residuals),
+                type(source.solver), getattr(source.solver, "policy", None))
+        hash(key)
+    except (TypeError, ValueError, AttributeError):
+        return None
+    return key
 
 
 class FastFilter:
@@ -70,6 +104,7 @@ class FastFilter:
             "python" if backend == "auto" else backend)
         self._kernels: dict[bool, Kernel] = {}
         self._failed: dict[bool, tuple[tuple, str]] = {}
+        self._warned = False
         self._rollouts: dict[tuple, Any] = {}
         #: how many times the step was traced (a run-time parameter change does not trace)
         self.traces = 0
@@ -141,10 +176,18 @@ class FastFilter:
         if not given:
             self._rollouts = {}
         start = time.perf_counter()
+        key = _verdict_key(self.source, given, self.qp_mode, self.backend)
+        if key is not None and key in _FAILED_TRACES:  # the same components failed to trace before
+            return self._fall_back(given, stamp, _FAILED_TRACES[key])
         try:
             kernel = build_kernel(self.source, stamp, self.qp_mode, self.backend, given)
         except (TraceError, BuildError) as exc:
-            return self._fall_back(given, stamp, str(exc))
+            why = str(exc)
+            fix = fix_for(why)
+            why = f"{why}; {fix}" if fix else why
+            if key is not None and isinstance(exc, TraceError):
+                _FAILED_TRACES[key] = why
+            return self._fall_back(given, stamp, why)
         kernel.setup_s = time.perf_counter() - start
         self.traces += 1
         if self.validate:
@@ -156,6 +199,9 @@ class FastFilter:
 
     def _fall_back(self, given: bool, stamp: tuple, why: str) -> None:
         self._failed[given] = (stamp, why)
+        if self._warned:  # one warning per filter
+            return None
+        self._warned = True
         warnings.warn(f"hocbf fast path off for {self.source.label()}): {why}; the autodiff filter runs instead",
                       FastPathWarning, stacklevel=4)
         return None
@@ -298,7 +344,7 @@ class FastFilter:
         rows = []
         xs, ts = x.tolist(), t.tolist()
         es = [e.tolist() for e in extra]
-        lo, hi = kernel.offsets["A"], kernel.offsets["h"]
+        lo, hi = kernel.offsets["u_nom"], kernel.offsets["h"]  # k, A, b: a NaN k breaks the QP too
         try:
             for i in range(len(xs)):
                 args = [*xs[i], ts[i], *(v for e, ten in zip(es, extra) for v in (e[i] if ten.dim() == 2 else e))]
@@ -319,8 +365,8 @@ class FastFilter:
         if kernel is None:
             failed = self._failed.get(given)
             why = failed[1] if failed else "not set up"
-            return (f"rows: autodiff (torch.func), fast path off: {why}; QP: backend {src.solver.name!r} in torch "
-                    f"({src.solver_reason})")
+            return (f"rows: autodiff (torch.func), fast path off: {why}; QP: backend {src.solver.name!r} "
+                    f"{_how_it_runs(src.solver)} ({src.solver_reason})")
         rows = f"rows: generated {f'C ({threads.describe()})' if kernel.c is not None else 'Python (one state at a time)'}"
         nominal = "nominal input k given or run in torch" if kernel.torch_controller else "controller traced"
         if kernel.residual:
@@ -332,7 +378,8 @@ class FastFilter:
             qp = (f"QP: fused in generated code ({fused_qp(src, self.qp_mode, self.backend)[1]}; backend "
                   f"{src.solver.name!r} where autodiff runs: {src.solver_reason})")
         else:
-            qp = f"QP: backend {src.solver.name!r} in torch ({fused_qp(src, self.qp_mode, self.backend)[1]}; {src.solver_reason})"
+            qp = (f"QP: backend {src.solver.name!r} {_how_it_runs(src.solver)}, on the generated rows "
+                  f"({fused_qp(src, self.qp_mode, self.backend)[1]}; {src.solver_reason})")
         return f"{rows}, {nominal}, validated against autodiff to 1e-9; {qp}"
 
     # rollouts ----------------------------------------------------------------------------------
@@ -344,6 +391,13 @@ class FastFilter:
     def __repr__(self) -> str:
         state = f"{self.backend} backend" if self.active else "autodiff fallback"
         return f"FastFilter({self.source!r}, {state})"
+
+
+def _how_it_runs(solver) -> str:
+    """What runs a backend's batch: a per-state Python loop (the numpy backends) or batched torch ops."""
+    if any(c.__name__ == "NumpyQP" for c in type(solver).__mro__):
+        return "called once per state from a Python loop (numpy rows, one solve each)"
+    return "batched in torch"
 
 
 def compile_filter(filt: SafetyFilter, qp: QPMode = "auto", backend: Backend = "auto",

@@ -67,8 +67,6 @@ def dense_fusable(m: int, q: int) -> bool:
 def fused_qp(source: SafetyFilter, qp_mode: QPMode, backend: Backend = "c") -> tuple[str | None, str]:
     """The QP the generated code solves (``"row"``, ``"scalar"``, ``"dense"`` or ``None``: the backend) and why."""
     m, q, solver = source.system.control_dim, len(source.row_names), source.solver
-    if solver.max_constraints is not None and q > solver.max_constraints and qp_mode != "fused":
-        return None, f"backend {solver.name!r} refuses {q} rows (its error is raised at call time)"
     if qp_mode == "solver":
         return None, f"backend {solver.name!r} kept (qp='solver')"
     if fused.fusable(m, q):
@@ -80,7 +78,7 @@ def fused_qp(source: SafetyFilter, qp_mode: QPMode, backend: Backend = "c") -> t
         why = f"the dense QP for {q} rows is fused in C only, the Python kernel hands it to backend {solver.name!r}"
     else:
         why = (f"q={q} rows and m={m} controls exceed the fused dense QP's q <= {dense_qp.MAXQ}, "
-               f"m <= {dense_qp.MAXM}: backend {solver.name!r} in torch")
+               f"m <= {dense_qp.MAXM}: backend {solver.name!r} solves it")
     if qp_mode == "fused":
         raise ConfigError(f"FastFilter qp='fused' cannot fuse this QP ({why}); use qp='auto' "
                           "(the filter's backend solves the QP)")
