@@ -18,7 +18,7 @@ from .params import RunTimeParams
 from .qp import QPBackend, QPProblem, QPResult
 from .registry import plugins
 from .residual import ResidualModel
-from .solver_choice import choose_solver, too_many_rows
+from .solver_choice import choose_solver
 from .system import System, check_batch
 
 #: ``SafetyFilter(fast=...)``: ``"auto"``, ``True`` or ``False``
@@ -208,10 +208,7 @@ class SafetyFilter:
         problem = self.system.bounds(x)
         B, m = u_nom.shape
         lb, ub = (None, None) if problem is None else (problem[0].expand(B, m), problem[1].expand(B, m))
-        error = too_many_rows(self.solver, A.shape[1])
-        if error:
-            raise ConfigError(error)
-        return self.solver(QPProblem(u_nom, A, b, lb, ub))
+        return self.solver(QPProblem(u_nom, A, b, lb, ub))  # its row limit was checked when the filter was built
 
     def _filter_autodiff(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None) -> FilterResult:
         check_batch(self.system, x, t)

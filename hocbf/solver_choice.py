@@ -2,7 +2,7 @@
 from __future__ import annotations
 
 from .errors import ConfigError
-from .qp import QPBackend, too_many_rows  # noqa: F401 (the one row-limit check, re-exported)
+from .qp import QPBackend, too_many_rows
 
 #: the most candidate active sets `active-set` enumerates (``plugins/active_set.py: MAX_CANDIDATES``)
 ACTIVE_SET_CANDIDATES = 1 << 16
@@ -38,8 +38,17 @@ def choose_solver(solver: str | QPBackend, policy: str | None, q: int, m: int, b
     """The filter's backend and why: ``"auto"`` (see `auto_solver_name`), a registered name, or an instance.
 
     ``policy`` applies to a backend built here; an instance keeps its own, and a different
-    ``policy`` given with it is an error (it would otherwise be ignored).
+    ``policy`` given with it is an error (it would otherwise be ignored). A backend that takes fewer
+    than ``q`` rows is refused here, once, when the filter is built (`too_many_rows`).
     """
+    backend, why = _backend(solver, policy, q, m, box)
+    error = too_many_rows(backend, q)
+    if error:
+        raise ConfigError(error)
+    return backend, why
+
+
+def _backend(solver: str | QPBackend, policy: str | None, q: int, m: int, box: bool) -> tuple[QPBackend, str]:
     from .registry import make_solver
 
     kwargs = {} if policy is None else {"policy": policy}

@@ -93,11 +93,11 @@ def test_several_rows_default_to_active_set_with_generated_rows():
 
 
 def test_closed_form_with_several_rows_names_the_way_out():
+    """The row limit is checked once, when the filter is built (whatever engine would run it)."""
     sys, cbfs, ctrl = two_circles()
-    x, t = batch(4, 3)
-    for fast in (False, "auto"):
+    for fast in (False, "auto", True):
         with pytest.raises(ConfigError, match="at most 1") as err:
-            SafetyFilter(sys, cbfs, ctrl, solver="closed-form", fast=fast).filter(x, t)
+            SafetyFilter(sys, cbfs, ctrl, solver="closed-form", fast=fast)
         assert "solver='auto'" in str(err.value) and "'active-set'" in str(err.value)
 
 

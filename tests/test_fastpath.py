@@ -135,13 +135,9 @@ def test_mimo_several_barriers_fuse_the_dense_qp_in_c_only():
         compile_filter(filt, qp="fused", backend="python")
 
 
-def test_closed_form_with_several_barriers_refuses_as_the_autodiff_filter(unicycle):
-    filt = experiment2(unicycle, "closed-form")
-    x, t = states(3, 4)
+def test_closed_form_with_several_barriers_is_refused_when_built(unicycle):
     with pytest.raises(ConfigError, match="at most 1"):
-        filt.filter(x, t)
-    with pytest.raises(ConfigError, match="at most 1"):
-        compile_filter(filt).filter(x, t)
+        experiment2(unicycle, "closed-form")
 
 
 class AffineResidual(ResidualModel):
