@@ -157,17 +157,14 @@ def fit_usage(study: str, cell: str | None, checkpoint: Path) -> str:
 
 
 def _new_study(args: argparse.Namespace) -> int:
-    from .study.template import study_template
+    from .study.template import study_template, write_study
 
     _import_now(args, None if args.out is None else Path(args.out).parent)
     text = study_template(args.system, imports=args.imports)
     if args.out is None:
         sys.stdout.write(text)
         return 0
-    out = Path(args.out)
-    if out.exists() and not args.force:
-        raise ConfigError(f"{out} exists; pick another path or add --force to replace it")
-    out.write_text(text)
+    out = write_study(args.out, text, force=args.force)
     print(f"{out}: a study of {args.system!r}; try it with: hocbf run {out} --quick")
     return 0
 
@@ -296,7 +293,8 @@ def parser() -> argparse.ArgumentParser:
     train.add_argument("--algo", choices=("TRPO", "PPO"), default="TRPO", help="the algorithm (default TRPO)")
     train.add_argument("--steps", type=int, default=TRAIN_STEPS,
                        help=f"environment steps (default {TRAIN_STEPS})")
-    train.add_argument("--out", default="policy.zip", help="the policy file to write (default: policy.zip)")
+    train.add_argument("--out", default="policy.zip", help="the policy file to write (default: policy.zip; NAME is "
+                                                           "NAME.zip, a folder DIR is DIR/policy.zip)")
     train.add_argument("--seed", type=int, default=0, help="the seed: the same seed gives the same policy (default 0)")
     train.add_argument("--cell", help="train on this sweep cell's plant (default: the nominal model)")
     train.add_argument("--shield", action="store_true",

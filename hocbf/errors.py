@@ -38,6 +38,11 @@ class InfeasibleError(HocbfError, RuntimeError):
     """A safety-filter QP has no solution and the policy is ``raise``."""
 
 
+class DiskFullError(HocbfError, OSError):
+    """A file could not be written for lack of space (``ENOSPC``, ``EDQUOT``): the message names the file and the
+    space left; what was written before is kept (every result file is replaced atomically)."""
+
+
 class CheckpointError(HocbfError, ValueError):
     """A checkpoint that is truncated, foreign, or made for another system or barrier."""
 

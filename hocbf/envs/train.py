@@ -2,6 +2,8 @@
 optionally shielded by the study's nominal safety filter."""
 from __future__ import annotations
 
+import os
+import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -88,6 +90,33 @@ def make_callback(report: TrainReport, total: int, progress: bool):
     return Recorder()
 
 
+def policy_path(out: str | Path) -> Path:
+    """Where `train_policy` saves: ``out`` ending in ``.zip`` (SB3 appends it: ``NAME`` is ``NAME.zip``; a folder,
+    or a path ending in ``/``: ``policy.zip`` in it), checked writable before any training."""
+    text = str(out)
+    if not text.strip():
+        raise ConfigError("--out is empty: give the policy's file, e.g. policy.zip")
+    path = Path(text)
+    if text.endswith(("/", os.sep)) or path.is_dir():
+        path = path / "policy.zip"
+    if path.suffix != ".zip":
+        path = path.with_name(path.name + ".zip")
+    if path.is_dir():
+        raise ConfigError(f"--out {out}: {path} is a folder; give a file name ending in .zip")
+    folder = path.parent
+    while not folder.exists() and folder != folder.parent:  # made when the policy is saved
+        folder = folder.parent
+    try:
+        if not folder.is_dir():
+            raise NotADirectoryError(f"{folder} is a file")
+        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=folder)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: {path} cannot be written ({exc.strerror or exc}); pick another path") from None
+    return path
+
+
 #: the formats of SB3's logger (``stable_baselines3.common.logger.configure``)
 LOG_FORMATS = ("stdout", "csv", "json", "log", "tensorboard")
 
@@ -132,7 +161,8 @@ def train_policy(study: str | Path, out: str | Path = "policy.zip", algo: str = 
                  progress: bool = True, quick: bool = False, callbacks: Sequence[Any] = (),
                  log: str | Path | None = None, log_formats: Sequence[str] = ("csv",)) -> TrainReport:
     """Train on ``from_study(study, cell)`` (inside `SafetyFilterWrapper` of the study's nominal filter when
-    ``shield``), save the model to ``out``; seeded: the same arguments give the same policy (one thread).
+    ``shield``), save the model to `policy_path` ``(out)`` (the report's ``path``); seeded: the same arguments
+    give the same policy (one thread).
 
     ``callbacks``: SB3 callbacks (``BaseCallback``) run beside the report's recorder; ``log``: a folder for SB3's
     logger in ``log_formats`` (any of `LOG_FORMATS`: ``csv`` writes ``progress.csv``, ``tensorboard`` event
@@ -143,7 +173,7 @@ def train_policy(study: str | Path, out: str | Path = "policy.zip", algo: str = 
     if steps < 1:
         raise ConfigError(f"--steps must be >= 1, got {steps}")
     cls = algorithm(algo)
-    out = Path(out)
+    out = policy_path(out)
     report = TrainReport(out, algo.upper(), steps, shield)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # reproducible (and fair on a shared machine)

@@ -12,9 +12,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
 
+from . import results  # noqa: E402
 from . import style as st  # noqa: E402
 from .config import Cell, StudyConfig  # noqa: E402
-from .plots import (Arrays, _limits, _plane, cell_slugs, h_starts, load_run, obstacle_fields,  # noqa: E402
+from .plots import (Arrays, _limits, _plane, cell_slugs, h_starts, load_run, obstacle_fields, recorded,  # noqa: E402
                     trajectories_of)
 from .scene import build_system  # noqa: E402
 
@@ -82,8 +83,13 @@ def animate_cell(config: StudyConfig, cell: Cell, arrays: Arrays, path: Path) ->
         fig.tight_layout()  # once: a layout engine would re-run on every frame
         anim = FuncAnimation(fig, draw, frames=len(ks), blit=False)
         path.parent.mkdir(parents=True, exist_ok=True)
-        anim.save(path, writer=PillowWriter(fps=FPS), dpi=DPI)
-        plt.close(fig)
+        try:
+            anim.save(path, writer=PillowWriter(fps=FPS), dpi=DPI)
+        except OSError as exc:  # a full disk: no partial GIF left behind, and the file named
+            path.unlink(missing_ok=True)
+            raise results.disk_full(path, exc) or exc
+        finally:
+            plt.close(fig)
     return path
 
 
@@ -95,8 +101,10 @@ def animate_run(out: Path, imports: Sequence[str] = ()) -> list[Path]:
     if not _plane(config):
         return []
     slugs, written = cell_slugs(config.cells), []
-    for cell in config.cells:
-        arrays = trajectories_of(out, cell)
-        if arrays:
-            written.append(animate_cell(config, cell, arrays, out / "figures" / f"animation-{slugs[cell.index]}.gif"))
+    with recorded(out, written):  # the GIFs are the run's figures: a fresh run deletes them, none is foreign
+        for cell in config.cells:
+            arrays = trajectories_of(out, cell)
+            if arrays:
+                written.append(animate_cell(config, cell, arrays,
+                                            out / "figures" / f"animation-{slugs[cell.index]}.gif"))
     return written

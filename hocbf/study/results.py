@@ -11,10 +11,12 @@
 from __future__ import annotations
 
 import contextlib
+import errno
 import io
 import json
 import os
 import resource
+import shutil
 import tempfile
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -25,7 +27,7 @@ import numpy as np
 import pandas as pd
 
 from .. import __version__
-from ..errors import ConfigError
+from ..errors import ConfigError, DiskFullError
 from . import provenance
 from .config import StudyConfig
 
@@ -39,18 +41,43 @@ MANIFEST, CSV, PARQUET, TRAJECTORIES = "study.json", "results.csv", "results.par
 
 
 def atomic_write(path: Path, write: Callable[[Any], None], binary: bool = True) -> None:
-    """Write ``path`` through ``write(file)`` into a temporary file beside it, then `os.replace`."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    """Write ``path`` through ``write(file)`` into a temporary file beside it, then `os.replace`; a full disk is
+    a `DiskFullError` naming ``path`` and the space left (the previous ``path``, if any, is kept)."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    except OSError as exc:
+        raise disk_full(path, exc) or exc
     try:
         with os.fdopen(fd, "wb" if binary else "w") as fh:
             write(fh)
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600: give the file the mode open() would
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        full = disk_full(path, exc) if isinstance(exc, OSError) else None
+        if full is not None:
+            raise full from exc
         raise
+
+
+def disk_full(path: Path, exc: BaseException) -> DiskFullError | None:
+    """A `DiskFullError` naming ``path`` and the space left where ``exc`` is ``ENOSPC``/``EDQUOT``, else ``None``."""
+    if not isinstance(exc, OSError) or isinstance(exc, DiskFullError) or exc.errno not in (errno.ENOSPC,
+                                                                                             errno.EDQUOT):
+        return None
+    folder = Path(path).parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    try:
+        free = f"{shutil.disk_usage(folder).free / 2**20:.1f} MiB free on {folder}"
+    except OSError:
+        free = f"the free space on {folder} unknown"
+    error = DiskFullError(f"no space left to write {path} ({free}): what was written before is kept; free some "
+                          "space and run the command again (hocbf run --resume keeps the finished cells)")
+    error.errno, error.path = exc.errno, Path(path)  # (not .filename: OSError would print that instead)
+    return error
 
 
 def _umask() -> int:

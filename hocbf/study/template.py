@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import re
 from collections.abc import Sequence
+from pathlib import Path
 
+from ..errors import ConfigError
 from ..registry import lookup, plugins
+from . import results
 
 #: controllers shipped for a system plugin (others: write a controller plugin, docs/plugins.md)
 SHIPPED_CONTROLLERS = {"unicycle": "go-to-goal", "double-integrator": "go-to-goal"}
@@ -92,3 +95,24 @@ def study_template(system_name: str, imports: Sequence[str] = ()) -> str:
         if first is not None else '{ name = "nominal" }'
     lines.append(f"cells = [{cell}]")
     return "\n".join(lines) + "\n"
+
+
+def write_study(out: str | Path, text: str, force: bool = False) -> Path:
+    """Write the study ``text`` to the file ``out`` (its folders made), atomically; an existing file is replaced
+    only with ``force``, a folder never. Errors name the path and what to do."""
+    path = Path(out)
+    if path.is_dir():
+        raise ConfigError(f"--out {out} is a folder; give the study's file name, e.g. {path / 'study.toml'}")
+    if path.exists() and not force:
+        raise ConfigError(f"{out} exists; pick another path or add --force to replace it")
+    folder = path.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir():
+        raise ConfigError(f"--out {out} cannot be written: {folder} is a file, not a folder; pick another path")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        results.atomic_write(path, lambda fh: fh.write(text), binary=False)
+    except OSError as exc:
+        raise ConfigError(f"--out {out} cannot be written ({exc.strerror or exc}); pick another path") from None
+    return path
