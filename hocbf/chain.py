@@ -14,7 +14,7 @@ from . import taylor
 from .barrier import Barrier
 from .class_k import ClassK, Linear, as_class_k, check_class_k
 from .errors import ConfigError, HocbfError, NonFiniteError, RelativeDegreeError, ShapeError
-from .jet import Jet, jet_function, lie_gain
+from .jet import Jet, jet_function, lie_gain_and_size
 from .system import System
 from .user_code import check_shapes, raise_diagnosed
 
@@ -35,16 +35,20 @@ def sample_states(system: System, n: int = 64, seed: int = 0, scale: float = 2.0
 
 def detect_relative_degree(system: System, barrier: Barrier, x: Tensor, t: Tensor,
                            tol: float = 1e-8, max_degree: int = 6, q: int | None = None) -> int:
-    """The first ``j`` with ``L_g L_f^(j-1) h ≠ 0`` on the sample states (above ``tol``).
+    """The first ``j`` with ``L_g L_f^(j-1) h ≠ 0`` on the sample states.
 
+    Relative, so that the answer does not depend on the units of ``h``, ``x`` or ``u``: ``L_g φ = ∇φ·g``
+    (``φ = L_f^(j-1) h``) counts as zero where ``|∇φ·g| <= tol·(|∇φ|·|g|)`` (the size of its terms, which
+    its rounding error is relative to; at least 64 ulp of the dtype) on every sample state.
     For a vector barrier of ``q`` rows, every row must have the same ``j``; rows that differ (or
     have none) are named in the error.
     """
     names = barrier.row_names(q)
     found: list[int | None] = [None] * len(names)
+    rel = max(float(tol), 64 * torch.finfo(x.dtype).eps) if x.is_floating_point() else float(tol)
     for j in range(1, max_degree + 1):
         try:
-            gain = lie_gain(system, barrier, j, x, t, vector=q is not None)
+            gain, size = lie_gain_and_size(system, barrier, j, x, t, vector=q is not None)
         except HocbfError:
             raise
         except Exception as exc:  # a raw torch error: name the function and the pattern
@@ -52,7 +56,8 @@ def detect_relative_degree(system: System, barrier: Barrier, x: Tensor, t: Tenso
         if not bool(torch.isfinite(gain).all()):
             raise NonFiniteError(f"L_g L_f^{j - 1} h of {barrier.name} on {system.name} is NaN/inf on sample states: "
                                  "a derivative of f, g or h is not defined there")
-        nonzero = (gain.abs().reshape(gain.shape[0], len(names), -1) > tol).any(2).any(0).tolist()
+        above = gain.abs() > rel * size
+        nonzero = above.reshape(gain.shape[0], len(names), -1).any(2).any(0).tolist()
         found = [j if (r is None and nz) else r for r, nz in zip(found, nonzero)]
         if all(r is not None for r in found):
             break
@@ -60,7 +65,7 @@ def detect_relative_degree(system: System, barrier: Barrier, x: Tensor, t: Tenso
     if missing:
         raise RelativeDegreeError(
             f"{', '.join(missing)} has no relative degree <= {max_degree} on {system.name}: "
-            f"L_g L_f^j h vanishes on every sample state (tolerance {tol})")
+            f"L_g L_f^j h vanishes on every sample state (relative tolerance {rel:g} of |grad L_f^j h|·|g|)")
     if len(set(found)) > 1:
         rows = ", ".join(f"{name}: {r}" for name, r in zip(names, found))
         raise RelativeDegreeError(
@@ -85,7 +90,8 @@ class HOCBF:
         alphas: one class-K function per order (or one for all; names such as ``"linear"``).
         c: the constants ``c_1 … c_r`` (or one for all).
         relative_degree: overrides the barrier's declared one; else detected on samples.
-        tol: the tolerance of the detection (``|L_g L_f^j h| <= tol`` counts as zero).
+        tol: the relative tolerance of the detection (``|L_g L_f^j h| <= tol·|∇L_f^j h|·|g|`` counts as
+            zero: the same answer in any units of ``h``, see `detect_relative_degree`).
         samples: states and times ``(x, t)`` for the shape check and the detection.
     """
 

@@ -49,7 +49,7 @@ def _run(args: argparse.Namespace) -> int:
     out = args.out if args.out is not None else study.default_out()
     try:
         table = study.run(out, resume=args.resume, progress=not args.no_progress, executor=executor,
-                          overwrite=args.overwrite)
+                          overwrite=args.overwrite, force=args.force)
     except KeyboardInterrupt:
         from .study.progress import say
 
@@ -218,6 +218,9 @@ def parser() -> argparse.ArgumentParser:
     run.add_argument("study", help="the study file, e.g. studies/experiment3.toml")
     run.add_argument("--out", help="output folder (default: runs/<study name>[-quick])")
     run.add_argument("--resume", action="store_true", help="skip the cells already finished in --out")
+    run.add_argument("--force", action="store_true",
+                     help="with --resume: resume even where the imported code or a named file (a policy zip) "
+                          "changed since the finished cells ran (it says what changed)")
     run.add_argument("--overwrite", action="store_true",
                      help="write into --out even if it holds another study's results or other files (those files "
                           "are kept, but results.* are replaced)")

@@ -158,6 +158,14 @@ def jet_function(system: System, barrier: Barrier, r: int, vector: bool = False)
 
 def lie_gain(system: System, barrier: Barrier, order: int, x: Tensor, t: Tensor, vector: bool = False) -> Tensor:
     """``L_g h^(order-1)`` at ``x: (B, n)``: ``(B, m)`` (``(B, q, m)`` for q rows; the relative-degree test)."""
+    return lie_gain_and_size(system, barrier, order, x, t, vector)[0]
+
+
+def lie_gain_and_size(system: System, barrier: Barrier, order: int, x: Tensor, t: Tensor,
+                      vector: bool = False) -> tuple[Tensor, Tensor]:
+    """``L_g φ = ∇φ·g`` for ``φ = h^(order-1)`` and the size of its terms ``|∇φ|·|g|`` (the scale its rounding
+    error is relative to), both ``(B, m)`` (``(B, q, m)`` for q rows)."""
     t = t.to(dtype=x.dtype, device=x.device)
     (gx, _), _ = _gradient_of_last(levels(system, barrier, order), vector)(x, t)
-    return torch.einsum(_GAIN[gx.dim()], gx, like_state(system.g, f"{system.name}.g")(x, t))
+    g = like_state(system.g, f"{system.name}.g")(x, t)
+    return torch.einsum(_GAIN[gx.dim()], gx, g), torch.einsum(_GAIN[gx.dim()], gx.abs(), g.abs())

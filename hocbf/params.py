@@ -7,10 +7,19 @@ being the barrier's or controller's name (``"moving-circle.center"``, ``"go-to-g
 barrier of the same name is ``"moving-circle#2"``). `SafetyFilter.update` sets them; the autodiff
 filter reads the attributes at each call, and the generated code reads them from one input vector
 ``p: (P,)`` packed here at each call, so a change never retraces.
+
+Threads: the user's barrier and controller read their parameters from their own attributes, so a call's
+``params=`` is applied to those attributes for the call and restored after it, under `PARAMS_LOCK`; every
+call of a filter that has run-time parameters holds that lock too, so no call sees another call's values.
+Calls of such filters from several threads are therefore serialized (correct, not concurrent); a filter
+without run-time parameters takes it only for its autodiff rows (torch.func's forward-mode levels are
+process-global, and two threads' jets corrupt each other), not in its generated code. `SafetyFilter.update`
+holds the lock as well.
 """
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -20,6 +29,10 @@ import torch
 from torch import Tensor
 
 from .errors import ConfigError, ShapeError
+
+
+#: held while run-time parameters are set or applied, and by every call of a filter that has some (see above)
+PARAMS_LOCK = threading.RLock()
 
 
 @dataclass(frozen=True)
@@ -87,23 +100,27 @@ class RunTimeParams:
 
     def set(self, changes: Mapping[str, Any]) -> None:
         """Set ``changes[key]`` (array-likes of each parameter's shape) on the owners; all or none."""
-        for key, v in self.checked(changes).items():
-            setattr(self.params[key].owner, self.params[key].attr, v)
+        checked = self.checked(changes)
+        with PARAMS_LOCK:
+            for key, v in checked.items():
+                setattr(self.params[key].owner, self.params[key].attr, v)
 
     @contextmanager
     def applied(self, changes: Mapping[str, Any] | None) -> Iterator[None]:
         """Within: ``changes`` set as by `set`; after, every owner's attribute is the object it was
-        (a call's ``params=``: the stored parameters are unchanged)."""
+        (a call's ``params=``: the stored parameters are unchanged); under `PARAMS_LOCK`, so that no other
+        thread's call sees them, nor saves them as the stored ones."""
         new = self.checked({} if changes is None else changes)
-        saved = [(self.params[key].owner, self.params[key].attr, getattr(self.params[key].owner, self.params[key].attr))
-                 for key in new]
-        try:
-            for key, v in new.items():
-                setattr(self.params[key].owner, self.params[key].attr, v)
-            yield
-        finally:
-            for owner, attr, value in saved:
-                setattr(owner, attr, value)
+        with PARAMS_LOCK:
+            saved = [(self.params[key].owner, self.params[key].attr,
+                      getattr(self.params[key].owner, self.params[key].attr)) for key in new]
+            try:
+                for key, v in new.items():
+                    setattr(self.params[key].owner, self.params[key].attr, v)
+                yield
+            finally:
+                for owner, attr, value in saved:
+                    setattr(owner, attr, value)
 
     def checked(self, changes: Mapping[str, Any]) -> dict[str, Tensor]:
         """``changes`` as float64 tensors of each parameter's shape, or an error naming the parameter."""

@@ -120,7 +120,7 @@ def check_finite(problem: QPProblem) -> None:
     """A `NonFiniteError` naming the first state whose ``k`` or ``A`` is NaN/inf or whose ``b`` is NaN: a NaN
     passes a QP solver as ``u = nan``, or as a box corner that breaks the constraint, with status OPTIMAL."""
     B = problem.batch
-    bad = ~(torch.isfinite(problem.u_nom.detach()).all(1) & torch.isfinite(problem.A.detach()).reshape(B, -1).all(1)
+    bad = ~(torch.isfinite(problem.u_nom.detach()).all(1) & torch.isfinite(problem.A.detach()).flatten(1).all(1)
             & ~torch.isnan(problem.b.detach()).any(1))
     if bool(bad.any()):
         i = int(torch.nonzero(bad)[0])

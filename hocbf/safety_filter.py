@@ -13,8 +13,8 @@ from torch import Tensor
 from .chain import HOCBF
 from .accelerator import DEFAULT_ACCELERATOR, CompiledStep, FusedRollout
 from .controller import Controller, as_controller
-from .errors import ConfigError, ShapeError
-from .params import RunTimeParams
+from .errors import ConfigError, NonFiniteError, ShapeError
+from .params import PARAMS_LOCK, RunTimeParams
 from .qp import QPBackend, QPProblem, QPResult
 from .registry import plugins
 from .residual import ResidualModel
@@ -94,6 +94,8 @@ class SafetyFilter:
         self.residuals = self._check_residuals(residuals)
         self.fast: FastMode = fast
         self._step: CompiledStep | None = None
+        #: whether a barrier or the controller declares run-time parameters (then calls hold `PARAMS_LOCK`)
+        self._has_params = bool(RunTimeParams.of(self))
 
     def _check_residuals(self, residuals) -> list[ResidualModel | None]:
         if residuals is None:
@@ -170,6 +172,10 @@ class SafetyFilter:
 
     def _constraints_autodiff(self, x: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         check_batch(self.system, x, t)
+        with PARAMS_LOCK:  # torch.func's forward AD levels are process-global: one autodiff jet at a time
+            return self._rows_autodiff(x, t)
+
+    def _rows_autodiff(self, x: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         rows_a, rows_b, values = [], [], []
         for cbf, res in zip(self.cbfs, self.residuals):
             jet = cbf.jet(x, t)
@@ -183,9 +189,15 @@ class SafetyFilter:
         """Filter a batch ``x: (B, n)``, ``t: (B,)``; ``u_nominal: (B, m)`` replaces the controller's ``k``;
         ``params`` (``{name: value}``, each value shared by the batch) are run-time parameters for this call
         only: the filter's stored ones (`update`) are unchanged after it."""
-        if params is not None:
-            with RunTimeParams.of(self).applied(params):
-                return self.filter(x, t, u_nominal)
+        if params is not None or self._has_params:
+            with PARAMS_LOCK:  # thread-safe: see hocbf.params (a filter without run-time parameters takes no lock)
+                if params is None:
+                    return self._filter(x, t, u_nominal)
+                with RunTimeParams.of(self).applied(params):
+                    return self._filter(x, t, u_nominal)
+        return self._filter(x, t, u_nominal)
+
+    def _filter(self, x: Tensor, t: Tensor, u_nominal: Tensor | None) -> FilterResult:
         result = self._accelerated(x, t, u_nominal, solve=True)
         return result if result is not None else self._filter_autodiff(x, t, u_nominal)
 
@@ -201,6 +213,14 @@ class SafetyFilter:
         if not isinstance(u_nominal, Tensor) or tuple(u_nominal.shape) != (B, m):
             shape = tuple(u_nominal.shape) if isinstance(u_nominal, Tensor) else type(u_nominal).__name__
             raise ShapeError(f"{what} {shape}, expected {(B, m)} (B states, m = {m} controls)")
+        # a non-finite state is the barriers' to name (its rows); here only a NaN k at a finite state
+        finite = torch.isfinite(u_nominal.detach()).all(1) | ~torch.isfinite(x.detach()).all(1)
+        if not bool(finite.all()):
+            i = int(torch.nonzero(~finite)[0])
+            who = "u_nominal" if what.startswith("u_nominal") else f"controller {self.controller.name}"  # type: ignore[union-attr]
+            raise NonFiniteError(f"{who} is NaN/inf at state {i} ({int((~finite).sum())} of {B}): "
+                                 f"{u_nominal[i].tolist()} at x = {x[i].tolist()}; the filter needs a finite nominal "
+                                 "input (a NaN passes the QP as NaN or as a box corner that breaks the constraint)")
         return u_nominal
 
     def solve(self, u_nom: Tensor, A: Tensor, b: Tensor, x: Tensor) -> QPResult:

@@ -183,7 +183,9 @@ def check_rows(fn_name: str, fn: Fn, x: Tensor, t: Tensor, out: Tensor) -> None:
     others = torch.ones(B, dtype=torch.bool, device=x.device)
     others[k] = False
     both = torch.isfinite(base) & torch.isfinite(out2)
-    moved = (((out2 - base).abs() > 1e-9 * (1 + base.abs())) & both).any(1) | (both != torch.isfinite(base)).any(1)
+    # relative to the output's own scale over the batch (not 1 + |h|: an h in small units would hide a mixing)
+    scale = torch.where(both, base.abs(), torch.zeros_like(base)).amax(0, keepdim=True)
+    moved = (((out2 - base).abs() > 1e-9 * (base.abs() + scale)) & both).any(1) | (both != torch.isfinite(base)).any(1)
     moved &= others
     if bool(moved.any()):
         rows = torch.nonzero(moved)[:, 0].tolist()

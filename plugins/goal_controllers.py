@@ -10,7 +10,7 @@ from torch import Tensor
 
 from hocbf import ConfigError, Controller, System
 
-from ._position import as_number
+from ._position import as_number, as_vector
 
 
 def wrap(angle: Tensor) -> Tensor:
@@ -37,7 +37,7 @@ class HeadingController(Controller):
     runtime_params = ("goal",)
 
     def __init__(self, system: System, goal: Sequence[float] = (2.5, 2.5), k: float = 0.5) -> None:
-        self.goal = torch.as_tensor(goal, dtype=torch.float64)
+        self.goal = as_vector("heading", "goal", goal, 2)
         L, r = (system_param("heading", system, p, "unicycle") for p in ("L", "r"))
         self.gain = L / r * as_number("heading", "k", k)
 
@@ -53,7 +53,7 @@ class PDController(Controller):
     runtime_params = ("goal",)
 
     def __init__(self, system: System, goal: Sequence[float] = (2.5, 2.5), kp: float = 0.5, kd: float = 1.0) -> None:
-        self.goal = torch.as_tensor(goal, dtype=torch.float64)
+        self.goal = as_vector("pd", "goal", goal, 2)
         self.mass = system_param("pd", system, "mass", "double integrator")
         self.kp, self.kd = as_number("pd", "kp", kp), as_number("pd", "kd", kd)
 

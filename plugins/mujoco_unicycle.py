@@ -21,6 +21,10 @@ from torch import Tensor
 from hocbf.errors import ConfigError
 from hocbf.plant import Plant
 
+#: where the engine's clock starts: an unstable world is reset to the model's start with its clock at 0, so a clock
+#: that never starts at 0 shows every reset, the first engine step's included (the dynamics do not read it)
+CLOCK = 1000.0
+
 #: how a missing engine is reported
 EXTRA = 'the mujoco-unicycle plant needs MuJoCo: pip install "hocbf[mujoco]"'
 
@@ -123,12 +127,19 @@ class MujocoUnicycle(Plant):
 
     @staticmethod
     def _obstacle(i: int, spec: dict[str, Any]) -> dict[str, Any]:
+        rule = (f"mujoco-unicycle obstacles[{i}] must be {{center = [x, y], radius = R > 0, velocity = [vx, vy] "
+                f"(optional)}} of finite numbers")
         try:
-            return {"center": [float(v) for v in spec["center"]][:2], "radius": float(spec["radius"]),
-                    "velocity": [float(v) for v in spec.get("velocity", (0.0, 0.0))][:2]}
-        except (KeyError, TypeError, ValueError):
-            raise ConfigError(f"mujoco-unicycle obstacles[{i}] must be {{center = [x, y], radius = R, velocity = "
-                              f"[vx, vy] (optional)}}, got {spec!r}") from None
+            out = {"center": [float(v) for v in spec["center"]], "radius": float(spec["radius"]),
+                   "velocity": [float(v) for v in spec.get("velocity", (0.0, 0.0))]}
+        except (KeyError, TypeError, ValueError, AttributeError):
+            raise ConfigError(f"{rule}, got {spec!r}") from None
+        for key in ("center", "velocity"):
+            if len(out[key]) != 2:  # a third number (a height?) was cut off, silently, before
+                raise ConfigError(f"{rule}: {key} has {len(out[key])} number(s), got {spec[key]!r} (the plane is 2-D)")
+        if not all(math.isfinite(v) for v in (*out["center"], *out["velocity"], out["radius"])) or out["radius"] <= 0:
+            raise ConfigError(f"{rule}, got {spec!r}")
+        return out
 
     def reset(self, x0: Tensor, t0: float = 0.0) -> Tensor:
         """Robots at ``x0: (B, 3)``, rolling at the mean wheel speed ``u``; the first measurement ``(B, 3)``."""
@@ -140,7 +151,7 @@ class MujocoUnicycle(Plant):
         m.mj_getState(self.model_, data, template, self._spec)
         state = np.tile(template, (B, 1))
         q, v = self._qpos, self._qvel
-        state[:, 0] = t0
+        state[:, 0] = CLOCK  # the engine's clock, for telling its resets only (self._t is the time)
         state[:, q], state[:, q + 1] = x[:, 0], x[:, 1]
         state[:, q + 3:q + 7] = np.stack([np.cos(x[:, 2] / 2), 0 * x[:, 2], 0 * x[:, 2], np.sin(x[:, 2] / 2)], 1)
         speed = self.r * self.u
@@ -164,7 +175,9 @@ class MujocoUnicycle(Plant):
         expected = self._state[:, 0] + n * self.timestep
         states, _ = rollout.rollout(self.model_, self.data, self._state, ctrl, nstep=n)
         self._state = np.ascontiguousarray(states[:, -1])
-        # mj_step resets an unstable world (NaN or huge accelerations) to the model's start, time included
+        # mj_step resets an unstable world (NaN or huge position, velocity, acceleration: its warnings) to the
+        # model's start, its clock to 0, then steps on: the clock, which starts at CLOCK, never at 0, shows every
+        # reset (rollout leaves in data.warning the counts of its last world only, so they cannot tell which)
         reset = np.abs(self._state[:, 0] - expected) > 0.5 * self.timestep
         self._lost |= reset | ~np.isfinite(self._state).all(1)
         self._t = self._t + dt

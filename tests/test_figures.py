@@ -193,3 +193,30 @@ def test_coinciding_violation_markers_stay_visible(box_circle_run, tmp_path, mon
     assert len(marks) == 3
     sizes = [line.get_markersize() for line in marks]
     assert sizes == sorted(sizes, reverse=True) and len(set(sizes)) == 3  # the one on top is the smallest
+
+
+def test_the_gif_is_large_with_one_panel_per_method(box_circle_run):
+    from PIL import Image
+
+    from hocbf.study.animate import animate_run
+
+    (path,) = animate_run(box_circle_run)
+    with Image.open(path) as gif:
+        width, height = gif.size
+        frames = gif.n_frames
+    assert width >= 900 and height >= 350 and frames > 10  # 448 x 496 with six paths in one panel before
+
+
+def test_coinciding_safe_rate_markers_shrink_in_turn(tmp_path, monkeypatch):
+    raw = copy.deepcopy(BOX_CIRCLE)
+    raw["sweep"] = {"cells": [{"name": "m=1.2", "mass": 1.2}, {"name": "m=1.4", "mass": 1.4}]}
+    config = parse_study(raw, "box-circle.toml")
+    table = pd.DataFrame([{"cell": c, "method": m, "mass": v, "safe_rate": 1.0, "safe_rate_tol": 1.0}
+                          for c, v in (("m=1.2", 1.2), ("m=1.4", 1.4)) for m in ("none", "nominal", "oracle")])
+    seen = {}
+    monkeypatch.setattr(plots, "_save", lambda fig, path, formats: seen.setdefault("fig", fig) and [])
+    plots.plot_safe_rate(config, table, tmp_path / "safe-rate", ("png",))
+    lines = sorted((line for line in seen["fig"].axes[0].get_lines() if line.get_label() in table["method"].values),
+                   key=lambda line: line.get_zorder())
+    sizes = [line.get_markersize() for line in lines]
+    assert len(sizes) == 3 and sizes == sorted(sizes, reverse=True) and len(set(sizes)) == 3

@@ -1,6 +1,7 @@
 """`HocbfEnv`: a gymnasium ``Env`` of one system, its barriers, a goal, a start sampler, ``dt`` and ``steps``."""
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -12,7 +13,7 @@ import torch
 from torch import Tensor
 
 from ..barrier import Barrier
-from ..errors import ConfigError
+from ..errors import ConfigError, NonFiniteError
 from ..goal import BoxGoal
 from ..simulate import rk4_step
 from ..system import System
@@ -39,7 +40,8 @@ def time_varying(barriers: Sequence[Barrier], state_dim: int, seed: int = 0) -> 
 
 class HocbfEnv(gym.Env):
     """Observation: the state ``(n,)`` (and ``t`` where a barrier is time-varying); action: the control ``(m,)``
-    in the system's box; RK4 steps of ``dt``; ``terminated`` in the goal, ``truncated`` after ``steps``;
+    in the system's box (an action outside it is clipped to it, ``info["action_clipped"]``; a None or NaN action
+    is an error); RK4 steps of ``dt > 0``; ``terminated`` in the goal, ``truncated`` after ``steps >= 1``;
     ``info``: ``h`` ``(q,)`` the barrier values and ``violation`` (some ``h < 0``)."""
 
     metadata = {"render_modes": []}
@@ -49,6 +51,10 @@ class HocbfEnv(gym.Env):
         if sampler.state_dim != system.state_dim:
             raise ConfigError(f"HocbfEnv: the sampler draws {sampler.state_dim} states, system {system.name} has "
                               f"{system.state_dim}")
+        if isinstance(dt, bool) or not isinstance(dt, (int, float)) or not 0 < float(dt) < math.inf:
+            raise ConfigError(f"HocbfEnv: dt must be a finite number > 0 (seconds per step), got {dt!r}")
+        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or int(steps) < 1:
+            raise ConfigError(f"HocbfEnv: steps must be a whole number >= 1 (steps per episode), got {steps!r}")
         self.system, self.barriers, self.goal, self.sampler = system, list(barriers), goal, sampler
         self.dt, self.steps, self.reward_spec = float(dt), int(steps), reward or Reward()
         self.with_time = time_varying(self.barriers, system.state_dim)
@@ -88,10 +94,22 @@ class HocbfEnv(gym.Env):
         return self._obs(), {"h": h, "violation": bool((h < 0).any())}
 
     def step(self, action):
-        u = torch.as_tensor(np.asarray(action, dtype=np.float64).reshape(1, -1))
-        if u.shape[1] != self.system.control_dim:
-            raise ConfigError(f"HocbfEnv.step: action has {u.shape[1]} entries, system {self.system.name} takes "
-                              f"{self.system.control_dim}")
+        m = self.system.control_dim
+        if action is None:
+            raise ConfigError(f"HocbfEnv.step: the action is None; system {self.system.name} takes {m} number(s)")
+        try:
+            given = np.asarray(action, dtype=np.float64).reshape(1, -1)
+        except (TypeError, ValueError) as exc:
+            raise ConfigError(f"HocbfEnv.step: the action must be {m} number(s), got {action!r}: {exc}") from None
+        if given.shape[1] != m:
+            raise ConfigError(f"HocbfEnv.step: action has {given.shape[1]} entries, system {self.system.name} takes "
+                              f"{m}")
+        if not np.isfinite(given).all():
+            raise NonFiniteError(f"HocbfEnv.step: the action is NaN/inf: {given[0].tolist()} (SafetyFilterWrapper "
+                                 "replaces a non-finite action by a safe one)")
+        # the action space is the input box: an action outside it is clipped (as the plant's actuators would)
+        clipped = np.clip(given, self.action_space.low, self.action_space.high)
+        u = torch.as_tensor(clipped)
         before = self._distance(self.state)
         self.state = rk4_step(self.system, self.state, self.t, u, self.dt)
         self.time += self.dt
@@ -102,7 +120,8 @@ class HocbfEnv(gym.Env):
         spec = self.reward_spec
         reward = (spec.progress * (before - self._distance(self.state)) - spec.effort * float((u * u).sum())
                   + spec.goal_bonus * reached - spec.violation * violation)
-        info = {"h": h, "violation": violation, "reached_goal": reached}
+        info = {"h": h, "violation": violation, "reached_goal": reached,
+                "action_clipped": bool((clipped != given).any())}
         return self._obs(), float(reward), reached, self.count >= self.steps and not reached, info
 
 

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 from gymnasium.vector import VectorActionWrapper, VectorEnv
 
-from ..errors import ConfigError
+from ..errors import ConfigError, ShapeError
 from ..safety_filter import FilterResult, SafetyFilter
 from .env import HocbfEnv
 
@@ -36,16 +36,50 @@ def _hocbf_env(env: gym.Env, where: str) -> HocbfEnv:
 
 
 def filter_info(result: FilterResult) -> dict[str, np.ndarray]:
-    """The info entries of a filter step: ``u_nominal, u_filtered: (B, m)``, ``qp_status, intervened: (B,)``."""
+    """The info entries of a filter step: ``u_nominal, u_filtered: (B, m)``, ``qp_status, intervened: (B,)``
+    (``u_nominal`` is what the filter got: the safe action where the given one was not finite)."""
     u, k = result.u.detach().numpy(), result.u_nominal.detach().numpy()
     return {"u_nominal": k, "u_filtered": u, "qp_status": result.status.numpy(),
             "intervened": np.abs(u - k).max(axis=1) > 1e-9}
 
 
+def safe_nominal(actions: np.ndarray, system) -> tuple[np.ndarray, np.ndarray]:
+    """``(u_nominal, nonfinite)``: ``actions: (B, m)`` with every row holding a NaN/inf replaced by the safe action
+    (the centre of the system's input box, 0 for an unbounded input), and which rows were replaced ``(B,)``."""
+    bad = ~np.isfinite(actions).all(1)
+    if bad.any():
+        box = system.control_bounds
+        m = actions.shape[1]
+        lo, hi = (np.full(m, -np.inf), np.full(m, np.inf)) if box is None else (np.asarray(box[0], np.float64),
+                                                                                np.asarray(box[1], np.float64))
+        centre = np.where(np.isfinite(lo) & np.isfinite(hi), (lo + hi) / 2, np.clip(0.0, lo, hi))
+        actions = np.where(bad[:, None], centre, actions)
+    return actions, bad
+
+
+def as_actions(actions, B: int, m: int, where: str) -> np.ndarray:
+    """``actions`` as a float64 ``(B, m)`` array, or a `ShapeError` naming the sizes (``None``: an error too)."""
+    if actions is None:
+        raise ShapeError(f"{where}: the action is None; pass {m} number(s) per env")
+    try:
+        arr = np.asarray(actions, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ShapeError(f"{where}: the action must be numbers, {m} per env, got {actions!r}: {exc}") from None
+    if arr.size != B * m:
+        raise ShapeError(f"{where}: got {arr.size} action entries (shape {arr.shape}), expected {B} env(s) x {m} "
+                         f"control(s) = {B * m}")
+    return arr.reshape(B, m)
+
+
 class SafetyFilterWrapper(gym.ActionWrapper):
     """Filters each action of a `HocbfEnv`; ``info`` gains ``u_nominal``, ``u_filtered`` ``(m,)``,
-    ``qp_status`` and ``intervened``; ``interventions`` counts the filtered steps that changed ``u``.
-    Given a gymnasium vector env it returns a `VectorSafetyFilterWrapper` (one batched filter call per step)."""
+    ``qp_status``, ``intervened`` and ``nonfinite_action``; ``interventions`` counts the filtered steps that
+    changed ``u``. Given a gymnasium vector env it returns a `VectorSafetyFilterWrapper` (one batched filter
+    call per step).
+
+    A non-finite action (a NaN/inf entry, e.g. a diverged policy) is never passed to the filter, which would
+    raise `NonFiniteError`: the safe action replaces it, the filter's answer to the nominal input at the centre
+    of the input box (0 for an unbounded input), and ``info["nonfinite_action"]`` is True that step."""
 
     def __new__(cls, env, safety_filter: SafetyFilter):
         if isinstance(env, VectorEnv):
@@ -61,9 +95,11 @@ class SafetyFilterWrapper(gym.ActionWrapper):
         self._info: dict[str, Any] = {}
 
     def action(self, action) -> np.ndarray:
-        u_nom = torch.as_tensor(np.asarray(action, dtype=np.float64).reshape(1, -1))
-        result = self.safety_filter.filter(self.base.state, self.base.t, u_nominal=u_nom)
+        given = as_actions(action, 1, self.base.system.control_dim, "SafetyFilterWrapper")
+        safe, bad = safe_nominal(given, self.base.system)
+        result = self.safety_filter.filter(self.base.state, self.base.t, u_nominal=torch.as_tensor(safe))
         self._info = {k: v[0] for k, v in filter_info(result).items()}
+        self._info["nonfinite_action"] = bool(bad[0])
         self.interventions += int(self._info["intervened"])
         return self._info["u_filtered"].copy()
 
@@ -87,9 +123,11 @@ class VectorSafetyFilterWrapper(VectorActionWrapper):
     def actions(self, actions) -> np.ndarray:
         x = torch.cat([torch.as_tensor(s) for s in self.env.get_attr("state")], 0)
         t = torch.as_tensor(np.asarray(self.env.get_attr("time"), dtype=np.float64))
-        u_nom = torch.as_tensor(np.asarray(actions, dtype=np.float64).reshape(x.shape[0], -1))
-        result = self.safety_filter.filter(x, t, u_nominal=u_nom)
-        self._info = filter_info(result)
+        system = self.env.get_attr("system")[0]
+        given = as_actions(actions, x.shape[0], system.control_dim, "VectorSafetyFilterWrapper")
+        safe, bad = safe_nominal(given, system)
+        result = self.safety_filter.filter(x, t, u_nominal=torch.as_tensor(safe))
+        self._info = {**filter_info(result), "nonfinite_action": bad}
         self.interventions += int(self._info["intervened"].sum())
         return self._info["u_filtered"].copy()
 

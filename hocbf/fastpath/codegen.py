@@ -121,7 +121,7 @@ def c_source(spec: StepSpec, step: Traced, rk4: Traced | None = None) -> str:
     body += [f"o[{k}] = {e};" for k, e in enumerate(exprs)]
     q, m = spec.q, spec.m
     a0, b0, u0 = lay.offset("A"), lay.offset("b"), lay.offset("u_nom")
-    finite = " && ".join(f"isfinite(o[{k}])" for k in range(a0, b0 + q))
+    finite = " && ".join(f"isfinite(o[{k}])" for k in range(u0, b0 + q))  # k, A, b: a NaN k breaks the QP too
     body.append(f"if (!({finite}) && i < bad) bad = i;")
     if spec.qp == "row":
         body.append(f"hocbf_qp_row({m}, o + {u0}, o + {a0}, o[{b0}], LB, UB, {spec.rho!r}, "

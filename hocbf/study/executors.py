@@ -235,9 +235,18 @@ def _one_thread() -> None:
 PR_SET_PDEATHSIG = 1
 
 
+_WORKER = [False]
+
+
+def in_worker() -> bool:
+    """Whether this process is a local worker (`worker_init` ran: SIGINT is ignored here)."""
+    return _WORKER[0]
+
+
 def worker_init(parent: int) -> None:
     """A local worker: one torch thread; SIGKILL when the driver ``parent`` dies (Linux); deaf to SIGINT and
     SIGTERM (sent to the whole process group by a terminal or `timeout`: the driver decides what they stop)."""
+    _WORKER[0] = True
     _one_thread()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, signal.SIG_IGN)

@@ -97,3 +97,91 @@ def differences(recorded: dict[str, Any] | None, current: dict[str, Any]) -> lis
         if was.get(name) != now.get(name):
             found.append(f"another {name} ({was.get(name) or 'absent'} there, {now.get(name) or 'absent'} here)")
     return found
+
+
+def file_hash(path: str | Path) -> str:
+    """sha256 of the bytes of ``path`` (a folder: of its ``.py`` files, by `code_hash`)."""
+    path = Path(path)
+    if path.is_dir():
+        return code_hash([path])
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _module_file(entry: str) -> Path | None:
+    """The file (or package folder) of an import entry: a path, or a module name located without importing it."""
+    if entry.endswith(".py") or "/" in entry or "\\" in entry:
+        return Path(entry) if Path(entry).exists() else None
+    try:
+        spec = importlib.util.find_spec(entry)
+    except (ImportError, ValueError):
+        return None
+    if spec is None:
+        return None
+    if spec.submodule_search_locations:
+        return Path(list(spec.submodule_search_locations)[0])
+    return Path(spec.origin) if spec.origin and Path(spec.origin).exists() else None
+
+
+def _files_named(raw: Any, folders: list[Path], key: str = "") -> dict[str, str]:
+    """``{value: hash}`` for every string of the study's tables that names an existing file (a policy zip, a
+    checkpoint), beside the study or in the working folder; ``study.imports`` aside (`run_inputs` hashes them)."""
+    found: dict[str, str] = {}
+    if isinstance(raw, dict):
+        for k, v in raw.items():
+            if f"{key}.{k}".lstrip(".") not in ("study.imports", "study.description"):
+                found.update(_files_named(v, folders, f"{key}.{k}"))
+    elif isinstance(raw, (list, tuple)):
+        for v in raw:
+            found.update(_files_named(v, folders, key))
+    elif isinstance(raw, str) and raw.strip() and len(raw) < 4096 and "\n" not in raw:
+        for folder in folders:
+            try:
+                path = folder / raw
+                if path.is_file():
+                    found[raw] = file_hash(path)
+                    break
+            except (OSError, ValueError):
+                continue
+    return found
+
+
+def run_inputs(config: Any) -> dict[str, Any]:
+    """What a run of ``config`` reads besides hocbf: ``imports`` (each ``[study] imports``/``--import`` entry →
+    the hash of its file, ``None`` where it is not found) and ``files`` (each file the tables name → its hash)."""
+    imports = {}
+    for entry in getattr(config, "imports", ()) or ():
+        where = _module_file(str(entry))
+        imports[str(entry)] = None if where is None else file_hash(where)
+    source = Path(str(getattr(config, "source", ""))).parent
+    folders = list(dict.fromkeys([source.resolve(), Path.cwd().resolve()]))
+    return {"imports": imports, "files": _files_named(getattr(config, "raw", {}), folders)}
+
+
+def input_differences(manifest: dict[str, Any], config: Any) -> list[str]:
+    """How the code and files a resumed run would read differ from those of the run in ``manifest``, one
+    phrase each (nothing where the manifest recorded none: an older run)."""
+    found = []
+    was_code = (manifest.get("provenance") or {}).get("code_hash") if isinstance(manifest.get("provenance"),
+                                                                                  dict) else None
+    if was_code is not None and was_code != code_hash():
+        found.append(f"hocbf's or the built-in plugins' code (code hash {str(was_code)[:12]} there, "
+                     f"{code_hash()[:12]} here)")
+    recorded = manifest.get("inputs")
+    if not isinstance(recorded, dict):
+        return found
+    now = run_inputs(config)
+    for kind, what in (("imports", "imported module"), ("files", "file")):
+        was, here = recorded.get(kind) or {}, now[kind]
+        for name in sorted(set(was) | set(here)):
+            if name not in here:
+                found.append(f"{what} {name!r} is no longer read")
+            elif name not in was:
+                found.append(f"{what} {name!r} is new")
+            elif was[name] != here[name]:
+                found.append(f"{what} {name!r} changed (sha256 {str(was[name])[:12]} there, "
+                             f"{str(here[name])[:12]} here)")
+    return found

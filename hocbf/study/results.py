@@ -127,7 +127,8 @@ def write_manifest(out: Path, config: StudyConfig, figures: Sequence[str] = ()) 
     """``OUT/study.json``: what produced the results, and the files it writes (``figures``: from `hocbf plot`).
 
     ``provenance``: the code and the library versions of this run (`hocbf.study.provenance`); a resumed run whose
-    earlier cells came from other code or versions keeps theirs in ``provenance_earlier``."""
+    earlier cells came from other code or versions keeps theirs in ``provenance_earlier``. ``inputs``: the hashes
+    of the imported modules and the files the tables name (`provenance.run_inputs`), which ``--resume`` checks."""
     now = provenance.provenance()
     # a resumed run keeps the results table (a fresh one has deleted it, and its earlier manifest is stale)
     resumed = (Path(out) / PARQUET).exists() and (Path(out) / MANIFEST).exists()
@@ -137,7 +138,7 @@ def write_manifest(out: Path, config: StudyConfig, figures: Sequence[str] = ()) 
     data = {"study": config.name, "source": config.source, "fingerprint": config.fingerprint,
             "quick": config.quick, "hocbf": now["hocbf"] or __version__, "config": config.raw,
             "files": study_files(config), "figures": sorted(figures), "provenance": now,
-            **({"provenance_earlier": earlier} if earlier else {})}
+            "inputs": provenance.run_inputs(config), **({"provenance_earlier": earlier} if earlier else {})}
     _dump_manifest(out, data)
 
 

@@ -20,7 +20,7 @@ import torch
 from ..errors import ConfigError, HocbfError
 from ..plant import simulate_plant
 from ..simulate import Trajectory, barrier_values, simulate
-from . import folder, results
+from . import executors, folder, provenance, results
 from .config import Cell, StudyConfig, load_study
 from .executors import Executor, make_executor
 from .interrupt import graceful_stop
@@ -90,6 +90,10 @@ def summarize(scene: Scene, method: str, traj: Trajectory, trained: Trained | No
     min_h = traj.min_h.double()
     safe = min_h >= 0.0  # strict: any h < 0 is a collision
     tol = traj.safe_within(cfg.evaluation.tolerance)
+    lost = getattr(traj, "nonfinite", None)
+    if lost is not None and bool(lost.any()):  # a rollout the plant lost is neither safe nor unsafe: not counted
+        kept = ~lost.to(torch.bool)
+        min_h, safe, tol = min_h[kept], safe[kept], tol[kept]
     row = _key_columns(cfg, cell, method)
     for axis in cfg.axes:
         row[axis] = axis_value(cfg, cell, axis, scene.nominal.params)
@@ -97,11 +101,11 @@ def summarize(scene: Scene, method: str, traj: Trajectory, trained: Trained | No
     row.update({
         "trajectories": n,
         "unsafe": int((~safe).sum()),
-        "safe_rate": float(safe.double().mean()),
-        "safe_rate_tol": float(tol.double().mean()),
+        "safe_rate": float(safe.double().mean()) if len(safe) else float("nan"),
+        "safe_rate_tol": float(tol.double().mean()) if len(tol) else float("nan"),
         "goal_rate": float(traj.reached_goal.double().mean()) if scene.goal is not None else float("nan"),
-        "min_h": float(min_h.min()),
-        "median_min_h": float(min_h.quantile(0.5)),
+        "min_h": float(min_h.min()) if len(min_h) else float("nan"),
+        "median_min_h": float(min_h.quantile(0.5)) if len(min_h) else float("nan"),
         "qp_infeasible": int((traj.infeasible > 0).sum()),
         "qp_infeasible_steps": int(traj.infeasible.sum()),
         "mean_steps": float(traj.steps.double().mean()),
@@ -118,7 +122,6 @@ def summarize(scene: Scene, method: str, traj: Trajectory, trained: Trained | No
         "status": OK, "error": "",
     })
     if cfg.plant is not None:  # plant studies only: the other tables stay as they were
-        lost = getattr(traj, "nonfinite", None)
         row.update(nonfinite=int(lost.sum()) if lost is not None else 0, note="")
         if row["nonfinite"]:
             row["note"] = lost_note(scene, lost)
@@ -129,7 +132,8 @@ def lost_note(scene: Scene, lost: torch.Tensor) -> str:
     """What the ``note`` column says of rollouts the plant lost (``lost: (N,)`` bool)."""
     starts = torch.nonzero(lost).flatten().tolist()
     return (f"plant {scene.plant.name!r} lost {len(starts)} of {len(lost)} rollouts partway (state NaN/inf or an "
-            f"unstable engine step) at starts {starts}: each is frozen at its last finite state")
+            f"unstable engine step) at starts {starts}: each is frozen at its last finite state and counted "
+            "neither safe nor unsafe (the rates are over the others)")
 
 
 def no_model_row(scene: Scene, method: str) -> dict[str, Any]:
@@ -163,11 +167,28 @@ def failed_outcome(config: StudyConfig, cell: Cell, exc: BaseException) -> CellO
 
 
 def run_cell_or_fail(config: StudyConfig, cell: Cell, progress: bool = False) -> CellOutcome:
-    """`run_cell`, or the failed rows of ``cell`` when it raises (an interrupt still propagates)."""
+    """`run_cell`, or the failed rows of ``cell`` when it raises, calls ``sys.exit()`` (`SystemExit`: a plugin
+    ending the process would end the run with cells missing and exit 0) or, in a worker process (which ignores
+    SIGINT, so its code raised it), `KeyboardInterrupt`. In the driver's process an interrupt propagates: the
+    user stops the run (the cell is not recorded; ``--resume`` runs it)."""
     try:
         return run_cell(config, cell, progress)
     except Exception as exc:
         return failed_outcome(config, cell, exc)
+    except SystemExit as exc:
+        return failed_outcome(config, cell, _called("sys.exit", exc))
+    except KeyboardInterrupt as exc:
+        if not executors.in_worker():
+            raise
+        return failed_outcome(config, cell, _called("KeyboardInterrupt", exc))
+
+
+def _called(what: str, exc: BaseException) -> BaseException:
+    """``exc`` with a message saying the cell's own code raised it (the traceback kept, for where)."""
+    code = f"({exc.code!r})" if isinstance(exc, SystemExit) else ""
+    named = RuntimeError(f"the cell's code raised {type(exc).__name__}{code} ({what}, e.g. in a plugin): "
+                         "the cell is failed, the others run")
+    return named.with_traceback(exc.__traceback__)
 
 
 def _arrays(traj: Trajectory) -> dict[str, np.ndarray]:
@@ -301,12 +322,15 @@ class Study:
         return folder.inside(Path(root), Path(root) / (self.config.name + ("-quick" if self.config.quick else "")))
 
     def run(self, out: str | Path | None = None, resume: bool = False, workers: int | None = None,
-            progress: bool = True, executor: Executor | None = None, overwrite: bool = False) -> pd.DataFrame:
+            progress: bool = True, executor: Executor | None = None, overwrite: bool = False,
+            force: bool = False) -> pd.DataFrame:
         """Run every cell not finished yet on ``executor`` (default: the study's ``[executor]``, with ``workers``
         local processes if given); rewrite ``OUT/results.*`` after each; return the whole table.
 
         ``OUT`` must be new, empty, or hold this study's files only (``overwrite``: write there anyway); one
-        run at a time. SIGINT/SIGTERM: the running cells finish and are kept, then `KeyboardInterrupt`."""
+        run at a time. SIGINT/SIGTERM: the running cells finish and are kept, then `KeyboardInterrupt`.
+        ``resume`` is refused where the code the run imports (hocbf, plugins, ``imports``) or a file its tables
+        name (a policy zip) changed since the finished cells ran; ``force`` resumes anyway, saying what changed."""
         if executor is None:
             spec = self.config.executor
             executor = make_executor(spec if workers is None else dataclasses.replace(spec, kind="local",
@@ -321,7 +345,7 @@ class Study:
         results.prepare_folder(out)
         cost = results.RunCost()
         with folder.locked(out), graceful_stop() as stop:
-            done = self._prepare(out, resume, overwrite)
+            done = self._prepare(out, resume, overwrite, force)
             todo = [c for c in self.cells if c.name not in done]
             bar = progress_bar(len(self.cells), self.config.name, "cell", progress,
                                initial=len(self.cells) - len(todo))
@@ -345,7 +369,8 @@ class Study:
             cost.record(out, cells=len(todo), resumed=len(todo) < len(self.cells))
         return self._table(done)
 
-    def _prepare(self, out: Path, resume: bool, overwrite: bool) -> dict[str, list[dict[str, Any]]]:
+    def _prepare(self, out: Path, resume: bool, overwrite: bool,
+                 force: bool = False) -> dict[str, list[dict[str, Any]]]:
         """Check ``out`` is ours, then continue it (``resume``) or delete what the last run there wrote; the rows
         of the cells already finished."""
         manifest = folder.claim(out, self.config.name, resume, overwrite)
@@ -357,6 +382,14 @@ class Study:
                     f"{out} holds results of another configuration of study {manifest.get('study')!r} "
                     f"(from {manifest.get('source')}, quick={manifest.get('quick')}); --resume continues only the "
                     "same study file and mode: pick another --out or drop --resume")
+            changed = provenance.input_differences(manifest, self.config)
+            if changed and not force:
+                raise ConfigError(f"{out}: --resume refused: the code or files this run reads changed since its "
+                                  f"finished cells ran: {'; '.join(changed)}. The finished cells would mix with "
+                                  "cells of other code: drop --resume (a fresh run), or add --force to resume anyway")
+            if changed:
+                warnings.warn(f"{out}: --resume --force: resuming across a change ({'; '.join(changed)}); the "
+                              "finished cells keep their results", stacklevel=3)
             table = results.read_results(out)
             if table is not None:
                 names = {c.name for c in self.cells}
@@ -396,8 +429,9 @@ class Study:
 
 
 def _results_key(config: StudyConfig) -> str:
-    """The fingerprint of ``config`` without ``study.description`` (which changes no number)."""
-    raw = dict(config.raw)
+    """The fingerprint of ``config`` without what changes no number: ``study.description``, ``[plot]``, and
+    ``[quick]`` in a run that is not quick."""
+    raw = {k: v for k, v in config.raw.items() if k != "plot" and (config.quick or k != "quick")}
     if isinstance(raw.get("study"), dict):
         raw["study"] = {k: v for k, v in raw["study"].items() if k != "description"}
     return dataclasses.replace(config, raw=raw).fingerprint
