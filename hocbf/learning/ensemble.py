@@ -22,7 +22,7 @@ from hocbf.errors import ConfigError
 
 #: the trust level is `TRUST_FACTOR` × this quantile of the training rows' spread (`trust_level`): held-out
 #: rows between training runs spread more than the rows the members were fitted on
-TRUST_QUANTILE, TRUST_FACTOR = 0.99, 2.0
+TRUST_QUANTILE, TRUST_FACTOR = 0.99, 4.0
 #: past ``FADE × `` the trust level the learned remainder is off: the nominal constraint with the margin
 FADE = 2.0
 #: the spread floor, relative to the training rows' median spread (keeps ``|error| / s`` finite)
