@@ -152,7 +152,18 @@ def test_disturbance_adds_its_bias_per_unit_time():
         plant.step(torch.zeros(3, 1, dtype=torch.float64), DT)
     assert torch.allclose(plant.state - x0, torch.tensor([0.2, -0.4, 0.0], dtype=torch.float64).expand(3, 3),
                           atol=1e-12)
-    assert plant.model is None  # the disturbed plant is not the model any more: no oracle
+    # the oracle's model is the drifted one: ẋ = f + bias + g u, which the plant follows exactly here (f = 0)
+    model = plant.model
+    bias = torch.tensor([0.1, -0.2, 0.0], dtype=torch.float64)
+    x, t = 3 * torch.randn(5, 3, dtype=torch.float64), torch.zeros(5, dtype=torch.float64)
+    u = torch.randn(5, 1, dtype=torch.float64)
+    inner = make_system("unicycle", u=0.0)
+    torch.testing.assert_close(model.dynamics(x, t, u), inner.dynamics(x, t, u) + bias, rtol=1e-15, atol=0)
+    assert model.with_params(u=0.3).u == 0.3 and torch.equal(model.with_params(u=0.3).bias, model.bias)
+    assert model.name == inner.name and model.control_bounds == inner.control_bounds
+    traj = simulate(model, lambda x, t: torch.zeros(3, 1, dtype=x.dtype), x0, DT, 10)
+    torch.testing.assert_close(traj.x[:, -1], plant.state, rtol=1e-12, atol=1e-12)
+    assert Disturbance(ModelPlant(inner), process_std=0.1).model is inner  # noise alone: the model is kept
 
 
 def test_seeded_plant_is_deterministic_and_the_seed_matters():

@@ -12,6 +12,7 @@ from torch import Tensor
 from ..errors import ConfigError
 from ..system import System
 from .base import Plant
+from .drifted import Drifted
 
 Std = float | Sequence[float]
 
@@ -152,7 +153,11 @@ class Disturbance(Wrapper):
 
     @property
     def model(self) -> System | None:
-        return None
+        """The inner model with the drift ``bias`` (`Drifted`; the process noise, like measurement noise, is not in it)."""
+        model = self.inner.model
+        if model is None or not bool(self.bias.any()):
+            return model
+        return Drifted(model, self.bias)
 
 
 def wrap(plant: Plant, noise_std: Std = 0.0, delay: int = 0, lag: float = 0.0, bias: Std = 0.0,
