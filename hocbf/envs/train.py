@@ -2,8 +2,6 @@
 optionally shielded by the study's nominal safety filter."""
 from __future__ import annotations
 
-import os
-import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -13,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError
+from ..output_path import writable_file
 from .env import HocbfEnv, Reward, scene_env, study_scene
 from .wrapper import SafetyFilterWrapper
 
@@ -96,25 +95,7 @@ def policy_path(out: str | Path) -> Path:
     text = str(out)
     if not text.strip():
         raise ConfigError("--out is empty: give the policy's file, e.g. policy.zip")
-    path = Path(text)
-    if text.endswith(("/", os.sep)) or path.is_dir():
-        path = path / "policy.zip"
-    if path.suffix != ".zip":
-        path = path.with_name(path.name + ".zip")
-    if path.is_dir():
-        raise ConfigError(f"--out {out}: {path} is a folder; give a file name ending in .zip")
-    folder = path.parent
-    while not folder.exists() and folder != folder.parent:  # made when the policy is saved
-        folder = folder.parent
-    try:
-        if not folder.is_dir():
-            raise NotADirectoryError(f"{folder} is a file")
-        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=folder)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        raise ConfigError(f"--out {out}: {path} cannot be written ({exc.strerror or exc}); pick another path") from None
-    return path
+    return writable_file(text, "policy.zip", f"--out {out}:", suffix=".zip")
 
 
 #: the formats of SB3's logger (``stable_baselines3.common.logger.configure``)

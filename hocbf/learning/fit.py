@@ -10,7 +10,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +21,7 @@ import torch
 from hocbf.barrier import Barrier
 from hocbf.chain import HOCBF
 from hocbf.errors import ConfigError, LogError
+from hocbf.output_path import writable_file
 from hocbf.safety_filter import SafetyFilter
 from hocbf.system import System
 
@@ -227,24 +227,7 @@ def checkpoint_path(out: str | os.PathLike | None) -> Path:
     if out is not None and not str(out).strip():
         raise ConfigError("fit_log: out (--out) is empty: give the checkpoint's path, e.g. residuals.pt")
     text = str(out) if out is not None else "residuals.pt"
-    path = Path(text)
-    if text.endswith(("/", os.sep)) or path.is_dir():
-        path = path / "residuals.pt"
-    if path.is_dir():
-        raise ConfigError(f"fit_log: out (--out) {path} is a folder; give a file name")
-    folder = path.parent
-    while not folder.exists() and folder != folder.parent:  # the checkpoint's folders are made when it is written
-        folder = folder.parent
-    try:
-        if not folder.is_dir():
-            raise NotADirectoryError(f"{folder} is a file")
-        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=folder)
-        os.close(fd)
-        os.unlink(probe)
-    except OSError as exc:
-        raise ConfigError(f"fit_log: out (--out) {path} cannot be written ({exc.strerror or exc}); pick another "
-                          "path") from None
-    return path
+    return writable_file(text, "residuals.pt", "fit_log: out (--out)")
 
 
 def fit_log(log: str | os.PathLike | pd.DataFrame, system: System | SafetyFilter,
