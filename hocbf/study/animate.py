@@ -15,8 +15,8 @@ from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
 from . import results  # noqa: E402
 from . import style as st  # noqa: E402
 from .config import Cell, StudyConfig  # noqa: E402
-from .plots import (Arrays, _limits, _plane, cell_slugs, h_starts, load_run, obstacle_fields, recorded,  # noqa: E402
-                    trajectories_of)
+from .plots import (Arrays, _limits, _plane, cell_slugs, h_starts, label_plane_grid, load_run,  # noqa: E402
+                    obstacle_fields, recorded, trajectories_of)
 from .scene import build_system  # noqa: E402
 
 #: at most this many frames per GIF (rollouts are subsampled), shown at FPS; inches of one method's panel
@@ -58,12 +58,7 @@ def animate_cell(config: StudyConfig, cell: Cell, arrays: Arrays, path: Path) ->
             robots[m], = ax.plot([], [], marker=s["marker"], color=s["color"], mec="k", ms=8, ls="")
             low = float(arrays[m]["min_h"][i])
             ax.set_title(f"{m}: {'collides' if low < 0 else 'safe'} (min h = {low:.2f})", color=s["color"])
-        for ax in axes[-1, :]:
-            ax.set_xlabel(st.state_label(system, plane[0]))
-        for ax in axes[:, 0]:
-            ax.set_ylabel(st.state_label(system, plane[1]))
-        for ax in list(axes.flat)[len(methods):]:
-            ax.axis("off")
+        label_plane_grid(axes, system, plane, len(methods))
         head = fig.suptitle("")
 
         def draw(frame: int):

@@ -253,6 +253,17 @@ def _rate_title(method: str, table: pd.DataFrame | None, cell: Cell, a: dict[str
     return f"{method}: {int(safe.sum())}/{len(safe)} safe ({st.percent(rate)})"
 
 
+def label_plane_grid(axes: np.ndarray, system, plane: list[int], used: int) -> None:
+    """Label a grid of plane panels ``axes`` ``(rows, cols)``: the plane's entries on the outer axes; the panels
+    after the first ``used`` are blank."""
+    for ax in axes[-1, :]:
+        ax.set_xlabel(st.state_label(system, plane[0]))
+    for ax in axes[:, 0]:
+        ax.set_ylabel(st.state_label(system, plane[1]))
+    for ax in list(axes.flat)[used:]:
+        ax.axis("off")
+
+
 def plot_trajectories(config: StudyConfig, cell: Cell, arrays: Arrays, path: Path,
                       formats: Sequence[str] = ("png", "pdf"), table: pd.DataFrame | None = None) -> list[Path]:
     """One panel per method: the rollouts of ``cell`` over its obstacles (unsafe ones in vermillion, their
@@ -291,12 +302,7 @@ def plot_trajectories(config: StudyConfig, cell: Cell, arrays: Arrays, path: Pat
                         if 0 <= k < last:
                             ax.plot(*a["x"][i, k][plane], "*", color="k", ms=7, zorder=4)
             ax.set_title(_rate_title(method, table, cell, a))
-        for ax in axes[-1, :]:
-            ax.set_xlabel(st.state_label(system, plane[0]))
-        for ax in axes[:, 0]:
-            ax.set_ylabel(st.state_label(system, plane[1]))
-        for ax in list(axes.flat)[len(methods):]:
-            ax.axis("off")
+        label_plane_grid(axes, system, plane, len(methods))
         n = arrays[methods[0]]["x"].shape[0]
         window = ("[plot] xlim, ylim" if config.plot.xlim and config.plot.ylim else
                   "fitted to the starts, goal and barriers; set [plot] xlim, ylim to widen it")
