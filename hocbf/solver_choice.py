@@ -13,7 +13,7 @@ def auto_solver_name(q: int, m: int, box: bool) -> tuple[str, str]:
 
     One row: the exact closed form. More: the exact batched `active-set` backend where autodiff
     runs (GPU batches, ``fast=False``); the fast path fuses in C the closed form wherever one
-    exists and otherwise the exact dense QP for ``q <= 16`` rows and ``m <= 8`` controls (see
+    exists and otherwise the exact dense QP for ``q <= 40`` rows and ``m <= 12`` controls (see
     ``hocbf/fastpath/plan.py: fused_qp``); too many active sets to enumerate: `daqp`.
     """
     if q <= 1:
@@ -21,7 +21,7 @@ def auto_solver_name(q: int, m: int, box: bool) -> tuple[str, str]:
     count = 3**m * 2**q if box else 2**q
     if count <= ACTIVE_SET_CANDIDATES:
         return "active-set", (f"{q} constraint rows: the exact batched active-set backend (the generated C "
-                              "kernel fuses the exact dense QP instead where q <= 16, m <= 8)")
+                              "kernel fuses the exact dense QP instead where q <= 40, m <= 12)")
     return "daqp", f"{q} rows and {m} controls: {count} active sets are too many to enumerate, so daqp"
 
 

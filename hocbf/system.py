@@ -29,6 +29,7 @@ class System(ABC):
     control_dim: ClassVar[int]
     defaults: ClassVar[dict[str, float]] = {}
     control_bounds: Bounds | None = None
+    _params: dict[str, float] = {}  # never mutated: a subclass whose __init__ skips System.__init__ has none
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)

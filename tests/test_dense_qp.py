@@ -22,8 +22,8 @@ num = st.floats(-3.0, 3.0, allow_nan=False, allow_infinity=False).filter(lambda 
 
 @st.composite
 def problems(draw, infeasible: bool = False):
-    """Up to 16 rows and 8 controls with a box; some rows zero, duplicated or parallel to another."""
-    m, q = draw(st.integers(1, 8)), draw(st.integers(1, 16))
+    """Up to MAXQ rows and MAXM controls with a box; some rows zero, duplicated or parallel to another."""
+    m, q = draw(st.integers(1, dense_qp.MAXM)), draw(st.integers(1, dense_qp.MAXQ))
     vec = lambda n: np.array(draw(st.lists(num, min_size=n, max_size=n)))  # noqa: E731
     k, b = vec(m), vec(q)
     A = np.stack([vec(m) for _ in range(q)])
@@ -115,8 +115,8 @@ def test_dense_qp_batch_equals_one_by_one_and_refuses_too_many_rows():
     # an unbounded side of the box: +-inf
     u_inf, status_inf, _ = dense_qp.solve(k, A, b, np.full((B, m), -np.inf), ub)
     assert (status_inf <= status).all()
-    with pytest.raises(ValueError, match="q <= 16"):
-        dense_qp.solve(k, np.zeros((B, 17, m)), np.zeros((B, 17)), lb, ub)
+    with pytest.raises(ValueError, match=f"q <= {dense_qp.MAXQ}"):
+        dense_qp.solve(k, np.zeros((B, dense_qp.MAXQ + 1, m)), np.zeros((B, dense_qp.MAXQ + 1)), lb, ub)
 
 
 # adaptive cruise control in SI units (Ames et al. 2014): x = (D, v, v0), u the wheel force in N

@@ -16,7 +16,7 @@ import torch
 
 from hocbf import HOCBF, SafetyFilter, simulate
 from hocbf.errors import InfeasibleError
-from hocbf.fastpath import compiler
+from hocbf.fastpath import compiler, dense_qp
 from hocbf.qp import OPTIMAL, RELAXED
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
@@ -122,13 +122,14 @@ def test_too_many_active_sets_for_active_set_still_fuse_the_exact_dense_qp():
 
 
 def test_too_big_for_the_dense_qp_falls_back_to_the_named_backend():
-    filt = faces((1.0, 1.1, 1.2))  # 18 rows > 16
+    halves = tuple(1.0 + 0.1 * i for i in range(dense_qp.MAXQ // 6 + 1))  # 6 rows per box: more than MAXQ
+    filt = faces(halves)
     x, t = box_states(40, 6, 6)
     step = filt.compiled()
     assert step.active and step._compiled.spec.qp is None
     res = step.run(x, t)
     text = filt.describe()
-    assert "rows: generated C" in text and "exceed the fused dense QP's q <= 16" in text and "'daqp'" in text
-    want = faces((1.0, 1.1, 1.2))
+    assert "rows: generated C" in text and f"exceed the fused dense QP's q <= {dense_qp.MAXQ}" in text and "'daqp'" in text
+    want = faces(halves)
     want.fast = False
     torch.testing.assert_close(res.u, want.filter(x, t).u, atol=1e-12, rtol=0)

@@ -51,7 +51,7 @@ class StepSpec:
     inputs: dict[str, int]
     lb: Sequence[float] | None
     ub: Sequence[float] | None
-    qp: str | None  # "row" (q == 1), "scalar" (m == 1), "dense" (C only: q <= 16, m <= 8) or None
+    qp: str | None  # "row" (q == 1), "scalar" (m == 1), "dense" (C only: q <= 40, m <= 12) or None
     rho: float
     #: inputs read whole by every state (the run-time parameters ``p``), not one row per state
     shared: tuple[str, ...] = ()

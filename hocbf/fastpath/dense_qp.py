@@ -7,8 +7,8 @@ after the ``#define`` lines of `DEFINES` (the constants shared with Python); it 
                               const double *lb, const double *ub, int policy, double rho,
                               double *u, double *viol);
 
-for ``min ½‖u − k‖²  s.t.  A u >= b,  lb <= u <= ub`` with ``m <= HOCBF_QP_MAXM = 8`` controls and
-``q <= HOCBF_QP_MAXQ = 16`` rows. ``A`` is ``(q, m)`` row-major, ``b: (q,)``, ``k, lb, ub: (m,)``
+for ``min ½‖u − k‖²  s.t.  A u >= b,  lb <= u <= ub`` with ``m <= HOCBF_QP_MAXM = 12`` controls and
+``q <= HOCBF_QP_MAXQ = 40`` rows. ``A`` is ``(q, m)`` row-major, ``b: (q,)``, ``k, lb, ub: (m,)``
 (``±INFINITY`` for a missing bound; ``lb <= ub`` is assumed). It writes ``u: (m,)`` and the violation of
 each row ``viol: (q,) = max(0, b − A u)`` (in the units of ``b``; 0 where OPTIMAL) and returns the status of `hocbf.qp`:
 
@@ -56,7 +56,7 @@ from ..errors import ConfigError, SolverError
 from ..qp import LV_EPS, REFINE_STEPS
 from . import cbuild
 
-MAXM, MAXQ = 8, 16
+MAXM, MAXQ = 12, 40
 LEAST_VIOLATION, SLACK, RAISE = 0, 1, 2
 POLICY_CODES = {"least-violation": LEAST_VIOLATION, "slack": SLACK, "raise": RAISE}
 FAILED = 3
