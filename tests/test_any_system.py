@@ -345,3 +345,33 @@ def test_drawing_a_run_folder_does_not_run_its_stored_imports(tmp_path, monkeypa
     assert main(["plot", str(run), "--format", "png"]) == 0, capsys.readouterr().err
     assert main(["render", str(run), "--frames", "2"]) == 0, capsys.readouterr().err
     assert not marker.exists()
+
+
+def test_a_system_whose_init_skips_system_init_runs_on_the_generated_path():
+    class Point(hocbf.System):  # a user's constructor that forgets super().__init__()
+        state_dim, control_dim = 2, 1
+
+        def __init__(self, gain: float) -> None:
+            self.gain = gain
+            self.control_bounds = ((-1.0,), (1.0,))
+
+        def f(self, x, t):
+            return torch.stack([x[:, 1], torch.zeros_like(x[:, 1])], 1)
+
+        def g(self, x, t):
+            return torch.stack([torch.zeros_like(x[:, :1]), self.gain * torch.ones_like(x[:, :1])], 1)
+
+    class Wall(hocbf.Barrier):
+        def h(self, x, t):
+            return 1.0 - x[:, 0]
+
+    system = Point(2.0)
+    assert system.params == {} and repr(system) == "Point()"
+    cbf = hocbf.HOCBF.exponential(Wall(), system, K=[1.0, 2.0])
+    filt = hocbf.SafetyFilter(system, [cbf], lambda x, t: x[:, :1] * 0 + 1.0)
+    x = torch.tensor([[0.0, 0.5], [0.8, 0.2]], dtype=torch.float64)
+    res = filt.filter(x, torch.zeros(2, dtype=torch.float64))
+    assert "generated" in filt.describe()
+    # the same u as the autodiff filter (the generated code read no parameters it does not have)
+    ref = hocbf.SafetyFilter(system, filt.cbfs, filt.controller, fast=False).filter(x, torch.zeros(2, dtype=torch.float64))
+    torch.testing.assert_close(res.u, ref.u, rtol=0, atol=1e-12)
