@@ -177,6 +177,16 @@ def test_rollout_checks_name_a_learned_filter_less_safe_or_more_infeasible_than_
     assert [f.code for f in rollout_findings(learned, nominal)] == ["infeasible", "less-safe"]
     fine = {"safe_rate": 1.0, "qp_infeasible_steps": 900, "trajectories": 20, "mean_steps": 400}
     assert rollout_findings(fine, nominal) == []
+    # safe by keeping away (the delayed double integrator): named, with the predictor in the advice
+    stalled = [f for f in rollout_findings({**fine, "goal_rate": 0.0}, {**nominal, "goal_rate": 0.95})]
+    assert [f.code for f in stalled] == ["stalls"] and "predict" in stalled[0].advice
+    assert rollout_findings({**fine, "goal_rate": 0.9}, {**nominal, "goal_rate": 0.95}) == []  # within 10 points
+    assert rollout_findings({**fine, "goal_rate": float("nan")}, {**nominal, "goal_rate": float("nan")}) == []
+    # against the oracle where it ran: a nominal filter that cuts through reaches the goal more often
+    oracle = {"goal_rate": 0.9}
+    assert rollout_findings({**fine, "goal_rate": 0.85}, {**nominal, "goal_rate": 1.0}, oracle) == []
+    assert "the oracle filter from 90%" in rollout_findings({**fine, "goal_rate": 0.5}, nominal, oracle)[0].text
+    assert rollout_findings({**fine, "goal_rate": 0.5}, {**nominal, "goal_rate": 0.55}, {"goal_rate": float("nan")}) == []
 
 
 def test_bad_ensemble_settings_are_named_errors():

@@ -13,7 +13,7 @@ from hocbf_plugins.unicycle import Unicycle
 
 from hocbf import ConfigError, make_barrier, make_controller, make_plant, make_system, simulate, simulate_plant
 from hocbf.chain import HOCBF
-from hocbf.plant import (ActuatorLag, Disturbance, MeasurementDelay, MeasurementNoise, ModelPlant, Plant, check_dims,
+from hocbf.plant import (ActuatorLag, DelayPredictor, Disturbance, MeasurementDelay, MeasurementNoise, ModelPlant, Plant, check_dims,
                          wrap)
 from hocbf.registry import make_solver, register, unregister
 from hocbf.safety_filter import SafetyFilter
@@ -133,6 +133,31 @@ def test_delay_shifts_the_measurement_by_k_steps():
     assert torch.equal(delayed.x, exact.x)  # the plant is the same, only what is measured moves
     assert torch.equal(delayed.y[:, 3:], exact.x[:, :-3])
     assert torch.equal(delayed.y[:, :3], exact.x[:, :1].expand(-1, 3, -1))  # before k steps: the first measurement
+
+
+def test_delay_predictor_with_the_true_model_measures_the_state():
+    real = make_system("unicycle")
+    u = torch.linspace(-1, 1, 6, dtype=torch.float64)[:, None]
+    policy = lambda y, t: u * torch.cos(3 * t)[:, None]  # noqa: E731 - commands that change every step
+    exact = simulate_plant(ModelPlant(real), policy, starts(6), DT, 20)
+    predicted = simulate_plant(wrap(ModelPlant(real), delay=3, predictor=real), policy, starts(6), DT, 20)
+    assert torch.equal(predicted.x, exact.x)
+    torch.testing.assert_close(predicted.y, exact.x, rtol=0, atol=1e-12)  # RK4 from y_{j-3} by u_{j-3..j-1}
+    late = simulate_plant(wrap(ModelPlant(real), delay=3), policy, starts(6), DT, 20)
+    assert (late.y - exact.x).abs().max() > 0.1  # without the predictor the measurement is 3 steps old
+
+
+def test_delay_predictor_with_a_wrong_model_errs_by_k_steps_of_it():
+    real, nominal = make_system("double-integrator", mass=1.3), make_system("double-integrator", mass=1.0)
+    u = torch.tensor([[1.0, -0.5]], dtype=torch.float64).expand(4, -1)
+    x0 = torch.zeros(4, 4, dtype=torch.float64)
+    for k in (1, 4):
+        traj = simulate_plant(DelayPredictor(ModelPlant(real), k, nominal), lambda y, t: u, x0, 0.1, 12)
+        # the velocity predicted k steps ahead with the wrong mass: off by k·dt·|u|·(1/1.0 − 1/1.3) once k steps ran
+        err = (traj.y[:, -1, 2:] - traj.x[:, -1, 2:]).abs()
+        torch.testing.assert_close(err[0], k * 0.1 * u[0].abs() * (1 - 1 / 1.3), rtol=1e-9, atol=0)
+    with pytest.raises(ConfigError, match="predictor's model"):
+        DelayPredictor(ModelPlant(real), 2, make_system("unicycle"))
 
 
 def test_lag_filters_the_input_with_its_time_constant():
@@ -288,6 +313,8 @@ def test_study_plant_fields_are_checked_and_named():
         study(plant={"noise_std": -0.1})
     with pytest.raises(ConfigError, match="delay"):
         study(plant={"delay": -2})
+    with pytest.raises(ConfigError, match="predict"):
+        study(plant={"delay": 2, "predict": "yes"})
     register("plants", "test-di", lambda seed=0: ModelPlant(make_system("double-integrator"), seed=seed))
     try:
         with pytest.raises(ConfigError, match=r"plant.*'test-di' has state_dim=4.*nominal system 'unicycle' has "

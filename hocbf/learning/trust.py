@@ -32,6 +32,8 @@ OUT_OF_DATA = 0.05
 GAIN_FLIP = 0.02
 #: the learned QP infeasible on more than this factor of the nominal's steps (plus `INFEASIBLE_SLACK`)
 INFEASIBLE_FACTOR, INFEASIBLE_SLACK = 2.0, 0.01
+#: the learned filter reaching the goal from this share of the starts fewer than the nominal one is a finding
+GOAL_DROP = 0.10
 
 
 class LearningWarning(UserWarning):
@@ -89,8 +91,11 @@ def model_findings(checks: Mapping[str, float], barrier: str) -> list[Finding]:
     return found
 
 
-def rollout_findings(learned: Mapping[str, Any], nominal: Mapping[str, Any]) -> list[Finding]:
-    """Findings from a learned method's results row against the nominal filter's row (same starts)."""
+def rollout_findings(learned: Mapping[str, Any], nominal: Mapping[str, Any],
+                     oracle: Mapping[str, Any] | None = None) -> list[Finding]:
+    """Findings from a learned method's results row against the nominal filter's row (same starts); the goal rate
+    against the ``oracle`` row's where it ran (a nominal filter that cuts through the obstacle reaches the goal
+    more often), else the nominal's."""
     found = []
     steps = max(1.0, float(learned.get("mean_steps", 0.0)) * float(learned.get("trajectories", 0) or 0))
     ours, theirs = float(learned.get("qp_infeasible_steps", 0)), float(nominal.get("qp_infeasible_steps", 0))
@@ -104,6 +109,15 @@ def rollout_findings(learned: Mapping[str, Any], nominal: Mapping[str, Any]) -> 
                              f"{nominal['safe_rate']:.0%}",
                              "more trajectories and excitation (train.trajectories, train.exploration_std); with "
                              "noise or lag, train.history or hocbf.with_actuator"))
+    goal = lambda row: float(row.get("goal_rate", float("nan")))  # noqa: E731 - NaN: no goal, or not run
+    reference, name = (oracle, "oracle") if oracle is not None and goal(oracle) == goal(oracle) else (nominal, "nominal")
+    ours, theirs = goal(learned), goal(reference)
+    if ours == ours and theirs == theirs and ours < theirs - GOAL_DROP:
+        found.append(Finding("stalls", f"reaches the goal from {ours:.0%} of the starts, the {name} filter from "
+                             f"{theirs:.0%}: its safety comes from keeping away",
+                             "more input excitation (train.exploration_std) so that Σ is identifiable; with a "
+                             "measurement delay, the current state predicted from the delayed one "
+                             "([plant] predict = true)"))
     return found
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 from .base import Plant, check_dims
 from .model import ModelPlant
 from .rollout import PlantTrajectory, simulate_plant
-from .wrappers import ActuatorLag, Disturbance, MeasurementDelay, MeasurementNoise, wrap
+from .wrappers import ActuatorLag, DelayPredictor, Disturbance, MeasurementDelay, MeasurementNoise, wrap
 
-__all__ = ["ActuatorLag", "Disturbance", "MeasurementDelay", "MeasurementNoise", "ModelPlant", "Plant",
+__all__ = ["ActuatorLag", "DelayPredictor", "Disturbance", "MeasurementDelay", "MeasurementNoise", "ModelPlant", "Plant",
            "PlantTrajectory", "check_dims", "simulate_plant", "wrap"]

@@ -1,4 +1,5 @@
-"""Wrappers any `Plant` takes: measurement noise and delay, a first-order actuator lag, an additive disturbance."""
+"""Wrappers any `Plant` takes: measurement noise and delay (and a predictor of it), a first-order actuator lag,
+an additive disturbance."""
 from __future__ import annotations
 
 import math
@@ -13,6 +14,7 @@ from ..errors import ConfigError
 from ..system import System
 from .base import Plant
 from .drifted import Drifted
+from .model import rk4_step
 
 Std = float | Sequence[float]
 
@@ -107,6 +109,41 @@ class MeasurementDelay(Wrapper):
         return self._past[0]
 
 
+class DelayPredictor(MeasurementDelay):
+    """The measurement ``k`` steps old advanced ``k`` steps by ``model`` (RK4) with the commands sent since:
+    ``ŷ_j = Φ_model(y_{j−k}; u_{j−k}, …, u_{j−1})``, a Smith predictor of the current state.
+
+    What a controller with a known sensor delay computes from its own commands (the first ``k`` steps advance
+    ``y_0`` by the commands sent so far). Where ``model`` is the plant's dynamics the prediction is the state;
+    otherwise its error is the model's, over ``k`` steps, and the learned remainder sees it on the predicted
+    states (``docs/learning.md``: a delayed state paired with the current input leaves the input gain
+    unidentifiable, a predicted one does not).
+    """
+
+    def __init__(self, inner: Plant, steps: int, model: System) -> None:
+        super().__init__(inner, steps)
+        if model.state_dim != inner.state_dim or model.control_dim != inner.control_dim:
+            raise ConfigError(f"the delay predictor's model {model.name!r} has {model.state_dim} states and "
+                              f"{model.control_dim} inputs, plant {inner.name!r} {inner.state_dim} and "
+                              f"{inner.control_dim}")
+        self.predictor = model
+
+    def reset(self, x0: Tensor, t0: float = 0.0) -> Tensor:
+        self._sent: deque[tuple[Tensor, float]] = deque(maxlen=self.steps)  # the commands since the measurement
+        return super().reset(x0, t0)
+
+    def step(self, u: Tensor, dt: float) -> Tensor:
+        y = super().step(u, dt)
+        if not self.steps:
+            return y
+        self._sent.append((u.clone(), dt))
+        t = self.inner.t - sum(h for _, h in self._sent)  # when y was measured
+        for u_k, h in self._sent:
+            y = rk4_step(self.predictor, y, t, u_k, h)
+            t = t + h
+        return y
+
+
 class ActuatorLag(Wrapper):
     """A first-order lag ``τ u̇_a = u − u_a`` (``u_a = 0`` at reset), exact over each held step."""
 
@@ -161,8 +198,9 @@ class Disturbance(Wrapper):
 
 
 def wrap(plant: Plant, noise_std: Std = 0.0, delay: int = 0, lag: float = 0.0, bias: Std = 0.0,
-         process_std: Std = 0.0) -> Plant:
-    """``plant`` with the wrappers whose settings are not off, input side first: lag, disturbance, noise, delay."""
+         process_std: Std = 0.0, predictor: System | None = None) -> Plant:
+    """``plant`` with the wrappers whose settings are not off, input side first: lag, disturbance, noise, delay
+    (with ``predictor``, a model: the delayed measurement advanced to the present, `DelayPredictor`)."""
     zero = lambda v: isinstance(v, numbers.Real) and v == 0  # noqa: E731 - a list of zeros is still checked
     if not (isinstance(lag, numbers.Real) and lag == 0):
         plant = ActuatorLag(plant, lag)
@@ -171,5 +209,5 @@ def wrap(plant: Plant, noise_std: Std = 0.0, delay: int = 0, lag: float = 0.0, b
     if not zero(noise_std):
         plant = MeasurementNoise(plant, noise_std)
     if not (isinstance(delay, numbers.Integral) and not isinstance(delay, bool) and delay == 0):
-        plant = MeasurementDelay(plant, delay)
+        plant = MeasurementDelay(plant, delay) if predictor is None else DelayPredictor(plant, delay, predictor)
     return plant

@@ -71,6 +71,6 @@ def build_plant(config: StudyConfig, cell: Cell, nominal: System, real: System) 
         base: Plant = ModelPlant(real.with_params(**params) if params else real, seed=int(seed))
     else:
         base = make_plant(spec.name, seed=int(seed), **params)
-    plant = wrap(base, **wrappers)
+    plant = wrap(base, **wrappers, predictor=nominal if spec.predict else None)
     check_dims(plant, nominal)
     return plant

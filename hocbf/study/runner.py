@@ -245,13 +245,14 @@ def judge_trust(config: StudyConfig, cell: Cell, rows: list[dict[str, Any]], tra
     from ..learning.trust import rollout_findings, summary, warn
 
     nominal = next((r for r in rows if r["method"] == "nominal"), None)
+    oracle = next((r for r in rows if r["method"] == "oracle"), None)
     for method, row in zip(methods, rows):
         row["trust"] = ""
         if method.training is None or method.training not in trained:
             continue
         found = list(trained[method.training].findings)
         if nominal is not None:
-            found += rollout_findings(row, nominal)
+            found += rollout_findings(row, nominal, oracle)
         row["trust"] = summary(found)
         warn(f"{config.name}: cell {cell.name!r}, method {method.name!r}", found)
 

@@ -324,6 +324,8 @@ class PlantSpec(Table):
     noise_std: NonNegative | tuple[NonNegative, ...] = Field(0.0, description="measurement noise std, one number "
                                                                               "or one per state entry")
     delay: Annotated[StrictInt, Field(ge=0)] = Field(0, description="measurement delay in steps")
+    predict: Bool = Field(False, description="advance the delayed measurement to the present through [system] "
+                                             "with the commands sent since (a Smith predictor)")
     lag: NonNegative = Field(0.0, description="first-order actuator time constant (0: none)")
     bias: Float | tuple[Float, ...] = Field(0.0, description="constant additive disturbance on x' per entry")
     process_std: NonNegative | tuple[NonNegative, ...] = Field(0.0, description="process noise std (per sqrt time)")
