@@ -98,6 +98,17 @@ class RunTimeParams:
         """The current values (copies), by key."""
         return {key: _current(p.owner, p.attr, key).clone() for key, p in self.params.items()}
 
+    def requires_grad(self) -> bool:
+        """Whether a current value requires grad (the cheap test of `requiring_grad`)."""
+        for p in self.params.values():
+            if getattr(getattr(p.owner, p.attr), "requires_grad", False):
+                return True
+        return False
+
+    def requiring_grad(self) -> list[str]:
+        """The keys whose current value requires grad (a gradient of ``u`` is asked for them)."""
+        return [key for key, p in self.params.items() if _current(p.owner, p.attr, key).requires_grad]
+
     def set(self, changes: Mapping[str, Any]) -> None:
         """Set ``changes[key]`` (array-likes of each parameter's shape) on the owners; all or none."""
         checked = self.checked(changes)

@@ -165,6 +165,8 @@ class QPBackend(ABC):
     max_constraints: int | None = None
     #: the weight ``ρ = 1/ε`` of stage 1 of ``least-violation`` (an interior-point solver needs less)
     least_violation_weight: float = 1.0 / LV_EPS
+    #: whether ``u`` keeps the autograd graph of ``k, A, b`` (the torch backends; a numpy solver does not)
+    differentiable: bool = True
 
     def __init__(self, policy: Policy = "least-violation", slack_weight: float = 1e6) -> None:
         if policy not in POLICIES:

@@ -92,10 +92,12 @@ class SafetyFilter:
         self.solver, self.solver_reason = choose_solver(solver, policy, len(self.row_names), system.control_dim,
                                                         system.control_bounds is not None)
         self.residuals = self._check_residuals(residuals)
+        self._learned = any(res is not None for res in self.residuals)
         self.fast: FastMode = fast
         self._step: CompiledStep | None = None
         #: whether a barrier or the controller declares run-time parameters (then calls hold `PARAMS_LOCK`)
-        self._has_params = bool(RunTimeParams.of(self))
+        self._runtime = RunTimeParams.of(self)  # which attributes are parameters (their values are read anew)
+        self._has_params = bool(self._runtime)
 
     def _check_residuals(self, residuals) -> list[ResidualModel | None]:
         if residuals is None:
@@ -198,8 +200,31 @@ class SafetyFilter:
         return self._filter(x, t, u_nominal)
 
     def _filter(self, x: Tensor, t: Tensor, u_nominal: Tensor | None) -> FilterResult:
+        if self.wants_grad(x, u_nominal):
+            return self._filter_autodiff(x, t, u_nominal)
         result = self._accelerated(x, t, u_nominal, solve=True)
         return result if result is not None else self._filter_autodiff(x, t, u_nominal)
+
+    def wants_grad(self, x: Tensor, u_nominal: Tensor | None = None) -> bool:
+        """Whether a call must keep the graph to ``u``: grad mode is on and ``x``, ``u_nominal``, a run-time
+        parameter or a residual's weight requires grad. Then the autodiff filter runs (the generated code has no
+        backward), and a backend without gradients (a numpy solver) is a `ConfigError`, not a silently detached
+        ``u``. A trained residual is frozen (`train_residuals`, `load_residuals`): it is a constant of the filter
+        until its owner unfreezes it (``model.requires_grad_(True)``)."""
+        if not torch.is_grad_enabled():
+            return False
+        trained = [i for i, res in enumerate(self.residuals)
+                   if res is not None and any(w.requires_grad for w in res.parameters())] if self._learned else []
+        if not (trained or getattr(x, "requires_grad", False) or getattr(u_nominal, "requires_grad", False)
+                or (self._has_params and self._runtime.requires_grad())):
+            return False  # the common call, kept cheap: a few attribute reads
+        asked = [name for name, v in (("x", x), ("u_nominal", u_nominal)) if getattr(v, "requires_grad", False)]
+        asked += self._runtime.requiring_grad() + [f"residual {i}'s weights" for i in trained]
+        if not getattr(self.solver, "differentiable", True):
+            raise ConfigError(f"a gradient of u is asked for ({', '.join(asked)} requires grad), but backend "
+                              f"{self.solver.name!r} solves in numpy and gives none: use solver='active-set' or "
+                              "'closed-form' (torch, differentiable), or call under torch.no_grad()")
+        return True
 
     def nominal(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None) -> Tensor:
         """``k``: the given ``u_nominal`` or the controller's, checked to be ``(B, m)``."""

@@ -19,6 +19,7 @@ class NumpyQP(QPBackend):
     retry_weight: float | None = None
     #: what to suggest where a relaxed QP, which always has a solution, was not solved
     advice: str = "try another backend"
+    differentiable = False  # numpy: the answer has no graph
 
     def solve(self, problem: QPProblem, slack_weight: float | None = None) -> QPResult:
         """``u: (B, m)``, ``status: (B,)``."""

@@ -123,7 +123,7 @@ def mlp(dtype="float64", activation="tanh", orders="all", margin=0.0, seed=0):
         res = 0.3 + 0.2 * torch.randn(64, 2, generator=g, dtype=torch.float64)
         model.set_standardization(x, t, torch.randn(64, 1, generator=g, dtype=torch.float64), res)
         model.margin.fill_(margin)
-        return model
+        return model.requires_grad_(False)  # frozen as fit_residual leaves a trained model: the kernel fuses it
     return make
 
 

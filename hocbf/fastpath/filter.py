@@ -222,7 +222,7 @@ class FastFilter:
         if params is not None:
             with RunTimeParams.of(self.source).applied(params):
                 return self.filter(x, t, u_nominal)
-        result = self.run(x, t, u_nominal)
+        result = None if self.source.wants_grad(x, u_nominal) else self.run(x, t, u_nominal)
         return result if result is not None else self.source._filter_autodiff(x, t, u_nominal)
 
     def __call__(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None,

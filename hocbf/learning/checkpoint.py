@@ -201,6 +201,7 @@ def load_residuals(path: str | os.PathLike, cbfs: HOCBF | Sequence[HOCBF] | None
                           "not adapt to the state and it cannot fall back to the nominal row off its data. Retrain "
                           "(TrainConfig.ensemble) for those", LearningWarning, stacklevel=2)
         model.use_margin = cfg.get("use_margin", True)
+        model.requires_grad_(False)  # trained: a constant of the filter (as fit_residual leaves it)
         model.margin_calibration, model.training_rows = cfg.get("margin_calibration"), cfg.get("training_rows")
         out.append(model)
     return out

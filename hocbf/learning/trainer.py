@@ -133,7 +133,9 @@ def fit_residual(model: MLPResidual, cbf: HOCBF, rows: dict[str, Tensor], config
                  standardize: bool = True, seed: int = 0) -> None:
     """Fit ``model`` on measured ``rows`` (``x, t, u, targets``) of ``cbf``'s barrier with Lightning; in place.
 
-    ``config.epochs`` passes over the rows, or more to make ``config.min_steps`` optimizer steps.
+    ``config.epochs`` passes over the rows, or more to make ``config.min_steps`` optimizer steps. The fitted model
+    is frozen (``requires_grad`` off: a constant of the filters it joins, which then run their generated code);
+    ``model.requires_grad_(True)`` makes its weights differentiable again (`SafetyFilter.wants_grad`).
     """
     from .datamodule import ReplayDataModule
     from .lightning_module import ResidualLearner
@@ -145,8 +147,10 @@ def fit_residual(model: MLPResidual, cbf: HOCBF, rows: dict[str, Tensor], config
     learner = ResidualLearner(model, lr=config.lr, weight_decay=config.weight_decay, min_lr_ratio=config.min_lr_ratio)
     batches = math.ceil(len(data["x"]) / config.batch_size)
     epochs = max(config.epochs, math.ceil(config.min_steps / batches))
-    make_trainer(config, epochs=epochs).fit(learner, datamodule=dm)
-    model.cpu()
+    model.requires_grad_(True)
+    with training_context(None, quiet=False):  # Lightning's deterministic=True is process-global: restored after
+        make_trainer(config, epochs=epochs).fit(learner, datamodule=dm)
+    model.cpu().requires_grad_(False)
     model.training_rows = int(len(data["x"]))
 
 

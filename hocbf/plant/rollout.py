@@ -149,6 +149,7 @@ def filter_of(policy: Policy):
     return policy if hasattr(policy, "filter") and hasattr(policy, "cbfs") else None
 
 
+@torch.no_grad()  # a rollout is data: no graph through its steps (a filter in it runs its generated code)
 def simulate_plant(plant: Plant, policy: Policy, x0: Tensor, dt: float, steps: int, t0: float = 0.0,
                    barriers: Sequence[Barrier] | None = None, goal: Callable[[Tensor], Tensor] | None = None,
                    stop_on_goal: bool = False, tol: float = 0.0, check_start: bool = True, *,
@@ -161,7 +162,8 @@ def simulate_plant(plant: Plant, policy: Policy, x0: Tensor, dt: float, steps: i
     state has. A rollout whose plant state turns NaN/inf is frozen at its last finite state and marked in
     ``nonfinite`` (``on_nonfinite="freeze"``), or raises `NonFiniteError` naming it (``"raise"``: `hocbf.simulate`).
     Where the plant offers a rollout of its own (`Plant.fused_rollout`) that runs instead, with the same numbers;
-    the model plant's (a fast filter's fused C loop) raises on NaN/inf either way.
+    the model plant's (a fast filter's fused C loop) raises on NaN/inf either way. It runs without autograd: the
+    returned tensors have no graph.
     """
     if not isinstance(x0, Tensor) or x0.ndim != 2 or x0.shape[1] != plant.state_dim:
         raise ShapeError(f"x0 must be a float tensor of shape (B, {plant.state_dim}) for plant {plant.name!r}")
