@@ -136,14 +136,14 @@ def test_delay_shifts_the_measurement_by_k_steps():
 
 
 def test_delay_predictor_with_the_true_model_measures_the_state():
-    real = make_system("unicycle")
+    real = DriftingUnicycle(w=0.5)  # f depends on t: the prediction must start at the measurement's time
     u = torch.linspace(-1, 1, 6, dtype=torch.float64)[:, None]
     policy = lambda y, t: u * torch.cos(3 * t)[:, None]  # noqa: E731 - commands that change every step
-    exact = simulate_plant(ModelPlant(real), policy, starts(6), DT, 20)
-    predicted = simulate_plant(wrap(ModelPlant(real), delay=3, predictor=real), policy, starts(6), DT, 20)
+    exact = simulate_plant(ModelPlant(real), policy, starts(6), DT, 20, t0=0.4)
+    predicted = simulate_plant(wrap(ModelPlant(real), delay=3, predictor=real), policy, starts(6), DT, 20, t0=0.4)
     assert torch.equal(predicted.x, exact.x)
     torch.testing.assert_close(predicted.y, exact.x, rtol=0, atol=1e-12)  # RK4 from y_{j-3} by u_{j-3..j-1}
-    late = simulate_plant(wrap(ModelPlant(real), delay=3), policy, starts(6), DT, 20)
+    late = simulate_plant(wrap(ModelPlant(real), delay=3), policy, starts(6), DT, 20, t0=0.4)
     assert (late.y - exact.x).abs().max() > 0.1  # without the predictor the measurement is 3 steps old
 
 

@@ -6,7 +6,9 @@ import pytest
 
 from hocbf.cli import TRAIN_STEPS, main, parser
 
-rl = pytest.importorskip("hocbf.envs.train", reason="the rl extra is not installed", exc_type=ImportError)
+pytest.importorskip("sb3_contrib", reason="the rl extra is not installed")
+pytest.importorskip("gymnasium", reason="the rl extra is not installed")
+from hocbf.envs import train as rl  # noqa: E402 - shipped: a broken import of it fails here, not a skip
 
 CALLBACKS = '''
 from stable_baselines3.common.callbacks import BaseCallback

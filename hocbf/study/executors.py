@@ -125,7 +125,7 @@ def dead_cells(running: Path) -> list[int]:
             continue
         if not _alive(pid):
             dead.append(cell)
-    return dead
+    return sorted(dead)  # in the study's order, whichever worker's process id is lower
 
 
 def _alive(pid: int) -> bool:
