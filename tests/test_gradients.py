@@ -165,3 +165,32 @@ def test_on_relaxed_states_the_gradient_is_the_least_violation_solution_s():
         fd = central(lambda v: filt.filter(v, t).u.sum(), x)
     assert fd.abs().max() > 0.1
     torch.testing.assert_close(grad, fd, rtol=1e-6, atol=1e-8 * float(fd.abs().max()))
+
+
+def test_a_differentiable_rollout_gives_the_gradient_of_the_final_state():
+    from hocbf import simulate
+
+    filt = unicycle_filter()
+    real = make_system("unicycle", u=0.7)
+    x0 = torch.tensor([[-1.9, 0.25, 0.05], [-1.8, -0.35, 0.1]], dtype=torch.float64)  # the row binds on the way
+
+    def final(x0, center=None):
+        if center is not None:
+            filt.update({"moving-circle.center": center})
+        return simulate(real, filt, x0, 0.2, 15, differentiable=True).x[:, -1].sum()
+
+    with torch.no_grad():
+        plain = simulate(real, filt, x0, 0.2, 15)
+    assert not plain.x.requires_grad  # a plain rollout is data
+    traj = simulate(real, filt, x0.clone().requires_grad_(True), 0.2, 15, differentiable=True)
+    torch.testing.assert_close(traj.x.detach(), plain.x, rtol=0, atol=1e-12)  # the same rollout, kept graph
+    assert (traj.infeasible == 0).all() and (traj.u.detach() - traj.u.detach().clamp(-0.99, 0.99)).abs().max() == 0
+    xg = x0.clone().requires_grad_(True)
+    grad, = torch.autograd.grad(final(xg), xg)
+    fd = central(lambda v: final(v).detach(), x0)
+    torch.testing.assert_close(grad, fd, rtol=1e-5, atol=1e-8 * float(fd.abs().max()))
+    center = torch.zeros(2, dtype=torch.float64, requires_grad=True)
+    grad, = torch.autograd.grad(final(x0, center), center)
+    fd = central(lambda v: final(x0, v).detach(), torch.zeros(2, dtype=torch.float64))
+    assert fd.abs().max() > 1e-3  # the obstacle steered the rollout
+    torch.testing.assert_close(grad, fd, rtol=1e-5, atol=1e-8 * float(fd.abs().max()))

@@ -149,11 +149,11 @@ def filter_of(policy: Policy):
     return policy if hasattr(policy, "filter") and hasattr(policy, "cbfs") else None
 
 
-@torch.no_grad()  # a rollout is data: no graph through its steps (a filter in it runs its generated code)
 def simulate_plant(plant: Plant, policy: Policy, x0: Tensor, dt: float, steps: int, t0: float = 0.0,
                    barriers: Sequence[Barrier] | None = None, goal: Callable[[Tensor], Tensor] | None = None,
                    stop_on_goal: bool = False, tol: float = 0.0, check_start: bool = True, *,
-                   on_nonfinite: Literal["freeze", "raise"] = "freeze") -> PlantTrajectory:
+                   on_nonfinite: Literal["freeze", "raise"] = "freeze",
+                   differentiable: bool = False) -> PlantTrajectory:
     """Roll ``policy(y, t)`` out on ``plant`` from ``x0: (B, n)`` for ``steps`` steps of ``dt``: the policy sees the
     measurements ``y``, safety and the goal are judged on the true states.
 
@@ -162,9 +162,22 @@ def simulate_plant(plant: Plant, policy: Policy, x0: Tensor, dt: float, steps: i
     state has. A rollout whose plant state turns NaN/inf is frozen at its last finite state and marked in
     ``nonfinite`` (``on_nonfinite="freeze"``), or raises `NonFiniteError` naming it (``"raise"``: `hocbf.simulate`).
     Where the plant offers a rollout of its own (`Plant.fused_rollout`) that runs instead, with the same numbers;
-    the model plant's (a fast filter's fused C loop) raises on NaN/inf either way. It runs without autograd: the
-    returned tensors have no graph.
+    the model plant's (a fast filter's fused C loop) raises on NaN/inf either way.
+
+    A rollout is data: it runs without autograd, and a filter in it runs its generated code. With
+    ``differentiable=True`` it keeps the graph through every step (the plant's step, the filter, a learned
+    residual), so that ``traj.x`` can be backpropagated to ``x0``, run-time parameters and weights that require
+    grad: the filter then runs autodiff, no fused rollout is used, and memory grows linearly with ``steps``.
     """
+    with torch.enable_grad() if differentiable else torch.no_grad():
+        return _rollout(plant, policy, x0, dt, steps, t0, barriers, goal, stop_on_goal, tol, check_start,
+                        on_nonfinite, differentiable)
+
+
+def _rollout(plant: Plant, policy: Policy, x0: Tensor, dt: float, steps: int, t0: float,
+             barriers: Sequence[Barrier] | None, goal: Callable[[Tensor], Tensor] | None, stop_on_goal: bool,
+             tol: float, check_start: bool, on_nonfinite: str, differentiable: bool) -> PlantTrajectory:
+    """The body of `simulate_plant`, in the autograd mode it chose."""
     if not isinstance(x0, Tensor) or x0.ndim != 2 or x0.shape[1] != plant.state_dim:
         raise ShapeError(f"x0 must be a float tensor of shape (B, {plant.state_dim}) for plant {plant.name!r}")
     check_steps("simulate_plant", dt, steps)
@@ -175,7 +188,7 @@ def simulate_plant(plant: Plant, policy: Policy, x0: Tensor, dt: float, steps: i
         barriers = [cbf.barrier for cbf in filt.cbfs]
     barriers = list(barriers or [])
     B = x0.shape[0]
-    fused = plant.fused_rollout(policy, x0, dt, barriers)
+    fused = None if differentiable else plant.fused_rollout(policy, x0, dt, barriers)
     if fused is not None:
         traj = fused.simulate(x0, steps, t0, barriers, goal, stop_on_goal, tol, check_start)
         plant.reset(traj.x[:, -1], float(traj.t[-1]))  # the plant ends where its rollout did
@@ -223,10 +236,11 @@ def simulate_plant(plant: Plant, policy: Policy, x0: Tensor, dt: float, steps: i
                                  f"(x = {x[i].tolist()}, u = {u[i].tolist()}): check f, g and the policy")
         bad |= lost
         active &= ~lost
-        x = torch.where(active[:, None], x_next, x)
-        y = x if exact else torch.where(active[:, None], y_next, y)
+        on = active[:, None].clone()  # its own tensor: autograd keeps it, and `active` changes in place
+        x = torch.where(on, x_next, x)
+        y = x if exact else torch.where(on, y_next, y)
         rec.n_steps += active.long()
-        rec.us[:, k] = torch.where(active[:, None], u, rec.us[:, k])
+        rec.us[:, k] = torch.where(on, u, rec.us[:, k])
         t = t + dt
         rec.xs[:, k + 1] = x
     traj = rec.trajectory(t0, dt, T, tol, names)
