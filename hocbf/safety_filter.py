@@ -152,10 +152,14 @@ class SafetyFilter:
         """What runs, and why: the rows (generated code or autodiff) and the QP (fused or which backend)."""
         step = self.compiled()
         if step is not None:
-            return step.describe()
-        why = "fast=False" if self.fast is False else "no accelerator registered"
-        return (f"rows: autodiff (torch.func) ({why}); QP: backend {self.solver.name!r} in torch "
-                f"({self.solver_reason})")
+            text = step.describe()
+        else:
+            why = "fast=False" if self.fast is False else "no accelerator registered"
+            text = (f"rows: autodiff (torch.func) ({why}); QP: backend {self.solver.name!r} in torch "
+                    f"({self.solver_reason})")
+        grads = (f"autodiff through backend {self.solver.name!r}" if getattr(self.solver, "differentiable", True)
+                 else f"none: backend {self.solver.name!r} is numpy (a call that asks for one is an error)")
+        return f"{text}; gradients (where x, u_nominal, a run-time parameter or a residual's weight requires grad): {grads}"
 
     def _accelerated(self, x: Tensor, t: Tensor, u_nominal: Tensor | None, solve: bool) -> FilterResult | None:
         """The compiled step's result, or ``None`` where autodiff runs."""

@@ -134,6 +134,10 @@ def test_gradcheck_through_the_multi_row_active_set_qp():
 def test_a_numpy_backend_asked_for_a_gradient_is_a_named_error():
     pytest.importorskip("daqp")
     filt = unicycle_filter(solver="daqp")
+    assert "gradients (where x, u_nominal, a run-time parameter or a residual's weight requires grad): none: " \
+           "backend 'daqp' is numpy" in filt.describe()
+    assert "gradients (" in unicycle_filter().describe() and "autodiff through backend 'closed-form'" in \
+           unicycle_filter().describe()
     x, t = active_states(filt)
     with pytest.raises(ConfigError, match=r"x requires grad.*'daqp'.*active-set"):
         filt.filter(x.clone().requires_grad_(True), t)
