@@ -17,7 +17,8 @@ from hocbf_plugins.daqp_backend import DaqpQP
 from hocbf_plugins.piqp_backend import PiqpQP
 
 pytestmark = pytest.mark.skipif(cbuild.compiler() is None, reason="no C compiler")
-num = st.floats(-3.0, 3.0, allow_nan=False, allow_infinity=False).filter(lambda v: v == 0 or abs(v) >= 1e-2)
+# a tiny entry becomes 0 (mapped, not filtered: a 40 x 12 problem would fail hypothesis' filter health check)
+num = st.floats(-3.0, 3.0, allow_nan=False, allow_infinity=False).map(lambda v: v if abs(v) >= 1e-2 else 0.0)
 
 
 @st.composite
