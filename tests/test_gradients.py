@@ -23,6 +23,15 @@ def unicycle_filter(solver: str = "auto", residual: MLPResidual | None = None) -
     return filt if residual is None else filt.with_residuals([residual])
 
 
+def two_circles_filter() -> SafetyFilter:
+    """The planar point (two inputs) between two discs, with the torch active-set backend: two rows."""
+    system = make_system("double-integrator")
+    bars = [make_barrier("circle", center=c, radius=0.5) for c in ((0.0, 0.0), (0.9, 0.2))]
+    cbfs = [HOCBF.exponential(b, system, (1.0, 3.0)) for b in bars]
+    ctrl = make_controller("pd", system=system, goal=(2.5, 2.5), kp=0.5, kd=1.0)
+    return SafetyFilter(system, cbfs, ctrl, solver=make_solver("active-set"))
+
+
 def active_states(filt: SafetyFilter, n: int = 400, binds: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
     """States in front of the obstacle where the row binds (``binds``; else where it does not) and the QP is
     feasible with ``u`` inside its box."""
@@ -111,11 +120,7 @@ def test_gradient_with_respect_to_a_residual_s_weights_equals_finite_differences
 
 
 def test_gradcheck_through_the_multi_row_active_set_qp():
-    system = make_system("double-integrator")
-    bars = [make_barrier("circle", center=c, radius=0.5) for c in ((0.0, 0.0), (0.9, 0.2))]
-    cbfs = [HOCBF.exponential(b, system, (1.0, 3.0)) for b in bars]
-    ctrl = make_controller("pd", system=system, goal=(2.5, 2.5), kp=0.5, kd=1.0)
-    filt = SafetyFilter(system, cbfs, ctrl, solver=make_solver("active-set"))
+    filt = two_circles_filter()
     g = torch.Generator().manual_seed(1)
     x = torch.cat([-2.0 + 1.5 * torch.rand(400, 2, generator=g, dtype=torch.float64),
                    torch.rand(400, 2, generator=g, dtype=torch.float64)], 1)
@@ -149,11 +154,7 @@ def test_a_numpy_backend_asked_for_a_gradient_is_a_named_error():
 
 
 def test_on_relaxed_states_the_gradient_is_the_least_violation_solution_s():
-    system = make_system("double-integrator")
-    bars = [make_barrier("circle", center=c, radius=0.5) for c in ((0.0, 0.0), (0.9, 0.2))]
-    cbfs = [HOCBF.exponential(b, system, (1.0, 3.0)) for b in bars]
-    ctrl = make_controller("pd", system=system, goal=(2.5, 2.5), kp=0.5, kd=1.0)
-    filt = SafetyFilter(system, cbfs, ctrl, solver=make_solver("active-set"))
+    filt = two_circles_filter()
     g = torch.Generator().manual_seed(1)
     x = torch.cat([-1.5 + 2.5 * torch.rand(4000, 2, generator=g, dtype=torch.float64),
                    2 * torch.rand(4000, 2, generator=g, dtype=torch.float64)], 1)
