@@ -199,3 +199,27 @@ def test_a_differentiable_rollout_gives_the_gradient_of_the_final_state():
     fd = central(lambda v: final(x0, v).detach(), torch.zeros(2, dtype=torch.float64))
     assert fd.abs().max() > 1e-3  # the obstacle steered the rollout
     torch.testing.assert_close(grad, fd, rtol=1e-5, atol=1e-8 * float(fd.abs().max()))
+
+
+def test_duplicate_rows_give_the_one_row_gradient_never_nan():
+    system = make_system("double-integrator")
+    ctrl = make_controller("pd", system=system, goal=(2.5, 2.5), kp=0.5, kd=1.0)
+    disc = lambda: HOCBF.exponential(make_barrier("circle", center=(0.0, 0.0), radius=0.5), system,  # noqa: E731
+                                     (1.0, 3.0))
+    twice = SafetyFilter(system, [disc(), disc()], ctrl, solver=make_solver("active-set"))  # linearly dependent
+    once = SafetyFilter(system, [disc()], ctrl, solver=make_solver("active-set"))
+    g = torch.Generator().manual_seed(1)
+    x = torch.cat([-1.5 + 1.2 * torch.rand(400, 2, generator=g, dtype=torch.float64),
+                   torch.rand(400, 2, generator=g, dtype=torch.float64)], 1)
+    t = torch.zeros(400, dtype=torch.float64)
+    with torch.no_grad():
+        res = twice.filter(x, t)
+    binds = (((res.a @ res.u[..., None])[..., 0] - res.b).abs() < 1e-9).all(1) & (res.status == 0)
+    x, t = x[binds][:8], t[:8]
+    assert len(x) == 8
+    grads = []
+    for filt in (twice, once):
+        xg = x.clone().requires_grad_(True)
+        grads.append(torch.autograd.grad(filt.filter(xg, t).u.sum(), xg)[0])
+    assert torch.isfinite(grads[0]).all()
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-9, atol=1e-12)
