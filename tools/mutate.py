@@ -74,8 +74,8 @@ MUTATIONS: tuple[Mutation, ...] = (
     # --- the active set (several rows) ---
     Mutation("active-set: an infeasible state kept feasible", "qp", "plugins/active_set.py",
              "        feasible &= ~dead\n", "        pass\n", GENERAL + ("-k", "active_set or active")),
-    Mutation("active-set: the relaxed QP's weight inverted", "qp", "plugins/active_set.py",
-             "w = (slack_weight or self.slack_weight) ** -0.5", "w = (slack_weight or self.slack_weight) ** 0.5",
+    Mutation("relax: the relaxed QP's weight inverted", "qp", "hocbf/relax.py",
+             "P[m:, m:] *= 1.0 if pure else float(weight)", "P[m:, m:] *= 1.0 if pure else 1.0 / float(weight)",
              GENERAL),
     Mutation("active-set: no refinement of the KKT solve", "qp", "plugins/active_set.py",
              "    x, _ = _kkt(C, d, x0, active, x, lam)  # one step of iterative refinement\n", "",
