@@ -341,3 +341,16 @@ def test_train_fields_are_sweep_axes_with_string_values():
         study(sweep={"cells": [{"train.orders": "top"}]})
     with pytest.raises(ConfigError, match=r"sweep.cells\[0\].u: must be a number"):
         study(sweep={"cells": [{"u": "fast"}]})
+
+
+def test_a_delay_longer_than_the_run_warns_and_costs_no_memory():
+    from hocbf.study.plants import build_plant
+
+    config = study(plant={"delay": 10_000}).config
+    uni = make_system("unicycle")
+    with pytest.warns(UserWarning, match=r"plant.delay = 10000 steps is not shorter than the rollout"):
+        build_plant(config, config.cells[0], uni, uni)
+    plant = wrap(ModelPlant(uni), delay=2_000_000_000)  # a ring filled as measurements come, not preallocated
+    y0 = plant.reset(starts(2))
+    for _ in range(3):
+        assert torch.equal(plant.step(torch.ones(2, 1, dtype=torch.float64), DT), y0)

@@ -101,12 +101,13 @@ class MeasurementDelay(Wrapper):
 
     def reset(self, x0: Tensor, t0: float = 0.0) -> Tensor:
         y = self.inner.reset(x0, t0)
-        self._past = deque([y] * (self.steps + 1), maxlen=self.steps + 1)  # a ring of the last k+1 measurements
+        # a ring of the last k+1 measurements, filled as they come (a delay longer than the run costs nothing)
+        self._first, self._past = y, deque([y], maxlen=self.steps + 1)
         return y
 
     def step(self, u: Tensor, dt: float) -> Tensor:
-        self._past.append(self.inner.step(u, dt))  # drops the oldest
-        return self._past[0]
+        self._past.append(self.inner.step(u, dt))  # drops the oldest once full
+        return self._past[0] if len(self._past) == self._past.maxlen else self._first
 
 
 class DelayPredictor(MeasurementDelay):

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Any
 
 from ..errors import ConfigError
@@ -65,6 +66,11 @@ def build_plant(config: StudyConfig, cell: Cell, nominal: System, real: System) 
         if not delay.is_integer():
             raise ConfigError(f"plant.delay must be a whole number of steps, got {delay!r}")
         wrappers["delay"] = int(delay)
+    steps = config.integration.steps
+    if isinstance(wrappers["delay"], int) and wrappers["delay"] >= steps:
+        warnings.warn(f"{config.name}: cell {cell.name!r}: plant.delay = {wrappers['delay']} steps is not shorter than "
+                      f"the rollout ([integration] steps = {steps}): the controller and the filter only ever see "
+                      "the first measurement", UserWarning, stacklevel=2)
     seed = over.pop("seed", spec.seed)
     params = {**spec.params, **over}
     if spec.name == "model":
