@@ -203,3 +203,59 @@ def test_complex_poles_use_the_ecbf_row(rng, unicycle, circle):
     torch.testing.assert_close(b, -(jet.drift + jet.values[:, 1] + jet.values[:, 0]), atol=1e-12, rtol=0)
     with pytest.raises(ConfigError, match="complex poles"):
         cbf.psi(x, t)
+
+
+class ExactRemainder(hocbf.ResidualModel):
+    """The remainder of ``true`` against ``nominal`` (two HOCBFs of one barrier), from their jets: what a perfect
+    learner would return (``Δ_j`` of every order, ``Σ_r``)."""
+
+    def __init__(self, nominal: HOCBF, true: HOCBF) -> None:
+        super().__init__(nominal.relative_degree, nominal.system.control_dim)
+        self.nominal, self.true = nominal, true
+
+    def forward(self, x, t):
+        a, b = self.nominal.jet(x, t), self.true.jet(x, t)
+        r = self.relative_degree
+        delta = torch.cat([(b.values - a.values)[:, 1:], (b.drift - a.drift)[:, None]], 1).reshape(-1, r)
+        return hocbf.Remainder(delta, b.gain - a.gain)
+
+
+@pytest.mark.parametrize("fast", [False, True])
+def test_the_exact_remainder_makes_the_nominal_filter_the_oracle(fast):
+    """Learned vs exact: the nominal chain corrected by the true system's remainder gives the true system's rows.
+    The drift enters every order (a position bias makes ḣ differ, a velocity bias ḧ), so a remainder added with
+    the wrong sign or at the wrong order changes the rows."""
+    from hocbf.plant.drifted import Drifted
+
+    nominal = hocbf.make_system("double-integrator")
+    true = Drifted(nominal.with_params(mass=1.3), torch.tensor([0.2, -0.1, 0.3, 0.15], dtype=torch.float64))
+    bar = hocbf.make_barrier("circle", center=(0.0, 0.0), radius=1.0)
+    cbf, oracle_cbf = (HOCBF.exponential(bar, s, (1.0, 3.0)) for s in (nominal, true))
+    ctrl = hocbf.make_controller("pd", system=nominal, goal=(2.5, 2.5), kp=0.5, kd=1.0)
+    learned = hocbf.SafetyFilter(nominal, [cbf], ctrl, residuals=[ExactRemainder(cbf, oracle_cbf)], fast=fast)
+    oracle = hocbf.SafetyFilter(true, [oracle_cbf], ctrl, fast=False)
+    g = torch.Generator().manual_seed(0)
+    x = torch.cat([-2.5 + 2 * torch.rand(64, 2, generator=g, dtype=torch.float64),
+                   torch.rand(64, 2, generator=g, dtype=torch.float64)], 1)
+    t = torch.zeros(64, dtype=torch.float64)
+    got, want = learned.filter(x, t), oracle.filter(x, t)
+    scale = float(want.b.abs().max())
+    torch.testing.assert_close(got.a, want.a, rtol=1e-12, atol=1e-12 * scale)
+    torch.testing.assert_close(got.b, want.b, rtol=1e-12, atol=1e-12 * scale)
+    torch.testing.assert_close(got.u, want.u, rtol=1e-10, atol=1e-10)
+    nominal_rows = hocbf.SafetyFilter(nominal, [cbf], ctrl, fast=False).filter(x, t)
+    assert float((nominal_rows.b - want.b).abs().max()) > 1e-2 * scale  # the remainder matters here
+
+
+def test_ecbf_sets_take_the_largest_pole_first():
+    """K = [2, 3]: s² + 3s + 2 = (s + 1)(s + 2), so c = [2, 1] (largest first, as documented) and
+    ψ_1 = ḣ + 2h; the row alone is symmetric in c_1, c_2, the sets ψ_j are not."""
+    system = hocbf.make_system("double-integrator")
+    bar = hocbf.make_barrier("circle", center=(0.0, 0.0), radius=1.0)
+    cbf = HOCBF.exponential(bar, system, (2.0, 3.0))
+    assert cbf.c == pytest.approx([2.0, 1.0], rel=1e-12)
+    x = torch.tensor([[1.5, -0.5, 0.3, 0.8], [-2.0, 1.0, -0.4, 0.1]], dtype=torch.float64)
+    t = torch.zeros(2, dtype=torch.float64)
+    p, v = x[:, :2], x[:, 2:]
+    h, hdot = (p * p).sum(1) - 1.0, 2 * (p * v).sum(1)
+    torch.testing.assert_close(cbf.psi(x, t), torch.stack([h, hdot + 2 * h], 1), rtol=1e-12, atol=1e-12)

@@ -90,7 +90,9 @@ MUTATIONS: tuple[Mutation, ...] = (
     Mutation("least violation: no proximal refinement", "lv", "hocbf/qp.py", "REFINE_STEPS = 1", "REFINE_STEPS = 0",
              GENERAL, note="the refinement shrinks a 1e-8 error: may be below the tests' tolerance"),
     Mutation("least violation: rows held at the larger of b and what stage 1 reached", "lv", "hocbf/qp.py",
-             "bound = torch.minimum(b, reached)", "bound = torch.maximum(b, reached)", GENERAL),
+             "bound = torch.minimum(b, reached)", "bound = torch.maximum(b, reached)", GENERAL,
+             note="near-equivalent: stage 2 then fails and stage 1's refined u stands, which is already the least "
+                  "intervention to O(eps^2) (eps = 1e-8)"),
     Mutation("least violation: stage 2 skipped (not the least intervention)", "lv", "hocbf/qp.py",
              "u[bad] = torch.where(ok, second.u.to(u1), u1)", "u[bad] = u1", GENERAL + ("tests/test_solvers.py",)),
     # --- the jet (Lie derivatives) ---
@@ -113,7 +115,7 @@ MUTATIONS: tuple[Mutation, ...] = (
              "return [d + a for d, a in zip(taylor.derivative(psi), comp)]", CHAIN),
     Mutation("chain: the ECBF's constants in the other order", "chain", "hocbf/chain.py",
              "c = sorted((-roots.real).tolist(), reverse=True)", "c = sorted((-roots.real).tolist())", CHAIN,
-             note="the row is symmetric in c_1, c_2; only the sets C_j (psi) tell"),
+             note="the row is symmetric in c_1, c_2; the sets psi_j tell (test_ecbf_sets_take_the_largest_pole_first)"),
     Mutation("chain: the margin loosens b", "chain", "hocbf/chain.py", "            b = b + margin",
              "            b = b - margin", CHAIN + MARGIN + ("tests/test_fastpath.py",)),
     Mutation("chain: b with the wrong sign", "chain", "hocbf/chain.py", "            b = -series[0]",
