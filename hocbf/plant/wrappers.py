@@ -118,7 +118,7 @@ class DelayPredictor(MeasurementDelay):
     ``y_0`` by the commands sent so far). Where ``model`` is the plant's dynamics the prediction is the state;
     otherwise its error is the model's, over ``k`` steps, and the learned remainder sees it on the predicted
     states (``docs/learning.md``: a delayed state paired with the current input leaves the input gain
-    unidentifiable, a predicted one does not).
+    unidentifiable; a predicted one pairs the input with the state it acts on).
     """
 
     def __init__(self, inner: Plant, steps: int, model: System) -> None:
