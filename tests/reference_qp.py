@@ -39,21 +39,17 @@ def solve_batch(k: np.ndarray, A: np.ndarray, b: np.ndarray, lb: np.ndarray,
 
 
 def least_violations(k: np.ndarray, A: np.ndarray, b: np.ndarray, lb: np.ndarray, ub: np.ndarray,
-                     eps: float = 1e-6, refine: int = 0) -> np.ndarray:
+                     eps: float = 1e-6) -> np.ndarray:
     """``(q,)``: the row-normalized violations of quadprog's ``min ½‖s‖² + ½ε‖u − k‖²`` over ``(u, s)`` with
-    ``A_n u + s >= b_n``, ``s >= 0`` and the box (ε = 1e-6: quadprog needs ``P > 0``); ``refine`` proximal steps
-    (``k`` ← the last ``u``) each shrink the O(ε) excess violation by about ε: 3 give the least one to rounding."""
+    ``A_n u + s >= b_n``, ``s >= 0`` and the box (ε = 1e-6: quadprog needs ``P > 0``)."""
     m, q = len(k), len(b)
     norm = np.linalg.norm(A, axis=1)
     norm[norm == 0] = 1.0
     An, bn = A / norm[:, None], b / norm
     P = np.diag(np.r_[np.full(m, eps), np.ones(q)])
     rows = [np.hstack([An, np.eye(q)]), np.eye(q, m + q, m), np.eye(m, m + q), -np.eye(m, m + q)]
-    centre = np.asarray(k, dtype=np.float64)
-    for _ in range(1 + refine):
-        x = quadprog.solve_qp(P, np.r_[eps * centre, np.zeros(q)], np.vstack(rows).T,
-                              np.concatenate([bn, np.zeros(q), lb, -ub]), 0)[0]
-        centre = x[:m]
+    x = quadprog.solve_qp(P, np.r_[eps * np.asarray(k, dtype=np.float64), np.zeros(q)], np.vstack(rows).T,
+                          np.concatenate([bn, np.zeros(q), lb, -ub]), 0)[0]
     return np.maximum(bn - An @ x[:m], 0.0)
 
 

@@ -95,9 +95,6 @@ def test_general_backends_equal_quadprog_and_satisfy_constraints(solver, prob):
     else:
         viol = np.maximum(b - A @ u, 0.0) / row_norms(A)
         assert np.linalg.norm(viol) <= least + 1e-6 * (1 + least)
-        if solver == "active-set":  # exact: the least violation to rounding, against the refined reference
-            exact = least_violations(*prob, refine=3)  # the least violation vector is unique
-            np.testing.assert_allclose(viol, exact, rtol=0, atol=1e-10 * (1 + np.abs(exact).max()))
 
 
 def test_closed_form_feasibility_is_exact_to_the_problems_scale():

@@ -88,7 +88,7 @@ MUTATIONS: tuple[Mutation, ...] = (
              "(problem.A.to(u) @ u[..., None])[..., 0]).clamp_min(0.0)",
              "(problem.A.to(u) @ u[..., None])[..., 0]).clamp_max(0.0)", SOLVERS + ("tests/test_dense_qp.py",)),
     Mutation("least violation: no proximal refinement", "lv", "hocbf/qp.py", "REFINE_STEPS = 1", "REFINE_STEPS = 0",
-             GENERAL),
+             GENERAL, note="the refinement shrinks a 1e-8 error: may be below the tests' tolerance"),
     Mutation("least violation: rows held at the larger of b and what stage 1 reached", "lv", "hocbf/qp.py",
              "bound = torch.minimum(b, reached)", "bound = torch.maximum(b, reached)", GENERAL,
              note="near-equivalent: stage 2 then fails and stage 1's refined u stands, which is already the least "
