@@ -92,7 +92,6 @@ class SafetyFilter:
         self.solver, self.solver_reason = choose_solver(solver, policy, len(self.row_names), system.control_dim,
                                                         system.control_bounds is not None)
         self.residuals = self._check_residuals(residuals)
-        self._learned = any(res is not None for res in self.residuals)
         self.fast: FastMode = fast
         self._step: CompiledStep | None = None
         #: whether a barrier or the controller declares run-time parameters (then calls hold `PARAMS_LOCK`)
@@ -218,7 +217,7 @@ class SafetyFilter:
         if not torch.is_grad_enabled():
             return False
         trained = [i for i, res in enumerate(self.residuals)
-                   if res is not None and any(w.requires_grad for w in res.parameters())] if self._learned else []
+                   if res is not None and any(w.requires_grad for w in res.parameters())]
         if not (trained or getattr(x, "requires_grad", False) or getattr(u_nominal, "requires_grad", False)
                 or (self._has_params and self._runtime.requires_grad())):
             return False  # the common call, kept cheap: a few attribute reads

@@ -32,6 +32,14 @@ def two_circles_filter() -> SafetyFilter:
     return SafetyFilter(system, cbfs, ctrl, solver=make_solver("active-set"))
 
 
+def point_states(n: int, low: float, span: float, speed: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
+    """``n`` planar-point states: positions in ``[low, low + span]²``, velocities in ``[0, speed]²`` (seeded)."""
+    g = torch.Generator().manual_seed(1)
+    x = torch.cat([low + span * torch.rand(n, 2, generator=g, dtype=torch.float64),
+                   speed * torch.rand(n, 2, generator=g, dtype=torch.float64)], 1)
+    return x, torch.zeros(n, dtype=torch.float64)
+
+
 def active_states(filt: SafetyFilter, n: int = 400, binds: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
     """States in front of the obstacle where the row binds (``binds``; else where it does not) and the QP is
     feasible with ``u`` inside its box."""
@@ -121,10 +129,7 @@ def test_gradient_with_respect_to_a_residual_s_weights_equals_finite_differences
 
 def test_gradcheck_through_the_multi_row_active_set_qp():
     filt = two_circles_filter()
-    g = torch.Generator().manual_seed(1)
-    x = torch.cat([-2.0 + 1.5 * torch.rand(400, 2, generator=g, dtype=torch.float64),
-                   torch.rand(400, 2, generator=g, dtype=torch.float64)], 1)
-    t = torch.zeros(400, dtype=torch.float64)
+    x, t = point_states(400, -2.0, 1.5)
     with torch.no_grad():
         res = filt.filter(x, t)
     rows_bind = ((res.a @ res.u[..., None])[..., 0] - res.b).abs() < 1e-9
@@ -155,10 +160,7 @@ def test_a_numpy_backend_asked_for_a_gradient_is_a_named_error():
 
 def test_on_relaxed_states_the_gradient_is_the_least_violation_solution_s():
     filt = two_circles_filter()
-    g = torch.Generator().manual_seed(1)
-    x = torch.cat([-1.5 + 2.5 * torch.rand(4000, 2, generator=g, dtype=torch.float64),
-                   2 * torch.rand(4000, 2, generator=g, dtype=torch.float64)], 1)
-    t = torch.zeros(4000, dtype=torch.float64)
+    x, t = point_states(4000, -1.5, 2.5, speed=2.0)
     with torch.no_grad():
         res = filt.filter(x, t)
     relaxed = (res.status == 1) & (res.u.abs() < 0.99).any(1)  # an input off its bound: u moves with x
@@ -208,10 +210,7 @@ def test_duplicate_rows_give_the_one_row_gradient_never_nan():
                                      (1.0, 3.0))
     twice = SafetyFilter(system, [disc(), disc()], ctrl, solver=make_solver("active-set"))  # linearly dependent
     once = SafetyFilter(system, [disc()], ctrl, solver=make_solver("active-set"))
-    g = torch.Generator().manual_seed(1)
-    x = torch.cat([-1.5 + 1.2 * torch.rand(400, 2, generator=g, dtype=torch.float64),
-                   torch.rand(400, 2, generator=g, dtype=torch.float64)], 1)
-    t = torch.zeros(400, dtype=torch.float64)
+    x, t = point_states(400, -1.5, 1.2)
     with torch.no_grad():
         res = twice.filter(x, t)
     binds = (((res.a @ res.u[..., None])[..., 0] - res.b).abs() < 1e-9).all(1) & (res.status == 0)
