@@ -38,14 +38,14 @@ def test_a_pinned_input_box_with_two_rows_is_solved_by_the_default_solver(system
 # --- a dead worker ------------------------------------------------------------------------------------------
 
 def _die_on_the_second(config, cell, progress=False):
-    """Cell 0 takes its time; cell 1 kills its worker, as the OOM killer or ``os._exit`` in a plugin would."""
+    """Cell 0 finishes; cell 1 kills its worker, as the OOM killer or ``os._exit`` in a plugin would. (Cell 0 used
+    to sleep 4 s and expect the broken pool to stop it: it lost that race whenever the second worker took longer
+    to spawn, about one run in four.)"""
     import os
-    import time
 
     if cell.index == 1:
         os._exit(3)
-    time.sleep(4.0)
-    raise AssertionError("cell 0 should have been stopped with the pool")
+    return cell.index
 
 
 def test_a_dead_worker_is_blamed_on_its_own_cell():
@@ -55,9 +55,12 @@ def test_a_dead_worker_is_blamed_on_its_own_cell():
 
     config = small().config
     assert [c.name for c in config.cells] == ["u=0.6", "u=0.8"]
+    done = []
     with pytest.raises(WorkerDied, match=r"while running cell 'u=0.8';") as info:
-        list(LocalExecutor(2).run(_die_on_the_second, config, config.cells))
-    assert "u=0.6" not in str(info.value)
+        for result in LocalExecutor(2).run(_die_on_the_second, config, config.cells):
+            done.append(result)
+    assert "u=0.6" not in str(info.value)  # the finished cell is not blamed
+    assert done in ([], [0])  # cell 0's result came before the error, or the broken pool took it
 
 
 # --- a full disk --------------------------------------------------------------------------------------------
