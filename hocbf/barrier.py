@@ -6,8 +6,10 @@ from collections.abc import Sequence
 
 from torch import Tensor
 
+from .edits import Edited
 
-class Barrier(ABC):
+
+class Barrier(Edited, ABC):
     """A (possibly time-varying) barrier function; subclasses implement ``h`` for batches.
 
     Set ``relative_degree`` (class or instance attribute) to declare it; it is then checked

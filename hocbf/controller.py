@@ -8,10 +8,11 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from .edits import Edited
 from .errors import ConfigError, HocbfError
 
 
-class Controller(ABC):
+class Controller(Edited, ABC):
     """A nominal controller; subclasses implement ``__call__`` for batches."""
 
     @abstractmethod

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 from typing import Literal, Union
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -94,9 +95,13 @@ class SafetyFilter:
         self.residuals = self._check_residuals(residuals)
         self.fast: FastMode = fast
         self._step: CompiledStep | None = None
+        self._tick = None  # the compiled step's one-state call (`step`), when it has one
         #: whether a barrier or the controller declares run-time parameters (then calls hold `PARAMS_LOCK`)
         self._runtime = RunTimeParams.of(self)  # which attributes are parameters (their values are read anew)
         self._has_params = bool(self._runtime)
+        #: `step`'s last status (`hocbf.qp`: 0 optimal, 1 relaxed, 2 infeasible) and how many of its calls relaxed
+        self.last_status: int | None = None
+        self.relaxed_steps = 0
 
     def _check_residuals(self, residuals) -> list[ResidualModel | None]:
         if residuals is None:
@@ -269,6 +274,44 @@ class SafetyFilter:
                  params: Mapping[str, object] | None = None) -> Tensor:
         """The filtered input ``(B, m)`` (``params``: run-time parameters for this call only, see `filter`)."""
         return self.filter(x, t, u_nominal, params).u
+
+    def step(self, x, t: float = 0.0, u_nominal=None, out: np.ndarray | None = None) -> np.ndarray:
+        """One state ``x: (n,)`` at time ``t`` → ``u: (m,)`` as numpy (into ``out: (m,)`` when given): a control
+        loop's tick. ``x`` and ``u_nominal: (m,)`` may be numpy arrays, sequences or tensors. On the generated
+        path it runs the kernel on buffers the filter keeps (no torch op); elsewhere it calls `filter` on a batch
+        of one, with the same answer. No gradients (use `filter`). The QP's status is in ``last_status``; a
+        relaxed state is counted in ``relaxed_steps`` (``policy="raise"``: an `InfeasibleError`)."""
+        with PARAMS_LOCK:  # the tick's buffers are the filter's own, and run-time parameters are read in place
+            tick = self._tick if self.fast is not False else None
+            if tick is None and self.fast is not False:
+                tick = self._tick = getattr(self.compiled(), "tick", None)
+            ran = tick(x, t, u_nominal, out) if tick is not None else None
+            u, status = ran if ran is not None else self._step_batch(x, t, u_nominal, out)
+            self.last_status = status
+            if status:
+                self.relaxed_steps += 1
+            return u
+
+    def _step_batch(self, x, t: float, u_nominal, out: np.ndarray | None) -> tuple[np.ndarray, int]:
+        """`step` through `filter` on a batch of one: ``u: (m,)`` and the status."""
+        n, m = self.system.state_dim, self.system.control_dim
+        given = [("x", x, n)] + ([] if u_nominal is None else [("u_nominal", u_nominal, m)])
+        batch = []
+        for name, value, size in given:
+            value = torch.as_tensor(np.asarray(value.detach() if isinstance(value, Tensor) else value,
+                                               dtype=np.float64))
+            if value.numel() != size:
+                raise ShapeError(f"step takes {name} of {size} numbers (one state, shape ({size},)), got "
+                                 f"shape {tuple(value.shape)}")
+            batch.append(value.reshape(1, size))
+        with torch.no_grad():
+            result = self.filter(batch[0], torch.full((1,), float(t), dtype=torch.float64),
+                                 batch[1] if u_nominal is not None else None)
+        u = result.u[0].numpy()
+        if out is not None:
+            out[...] = u
+            u = out
+        return u.copy() if out is None else u, int(result.status[0])
 
     def fused_step(self, system: System, dt: float) -> FusedRollout | None:
         """The filter and one RK4 step of ``system`` fused by the accelerator (for `simulate`); else ``None``."""

@@ -10,12 +10,13 @@ from typing import Any, ClassVar
 import torch
 from torch import Tensor
 
+from .edits import Edited
 from .errors import ConfigError, ShapeError
 
 Bounds = tuple[Sequence[float], Sequence[float]]
 
 
-class System(ABC):
+class System(Edited, ABC):
     """A control-affine system; subclasses set ``state_dim``, ``control_dim``, ``defaults``
     and implement ``f`` and ``g`` for batches.
 
@@ -45,16 +46,7 @@ class System(ABC):
                 f"{type(self).__name__} has no parameter(s) {unknown}; "
                 f"its parameters are {sorted(self.defaults)}"
             )
-        values: dict[str, float] = {}
-        for name, value in {**self.defaults, **params}.items():
-            try:
-                values[name] = float(value)
-            except (TypeError, ValueError):
-                raise ConfigError(
-                    f"{type(self).__name__} parameter {name!r} must be a number, got {value!r}"
-                ) from None
-            if not math.isfinite(values[name]):
-                raise ConfigError(f"{type(self).__name__} parameter {name!r} must be a finite number, got {value!r}")
+        values = {name: _number(type(self).__name__, name, value) for name, value in {**self.defaults, **params}.items()}
         self._params = values
         if control_bounds != "default":
             self.control_bounds = _check_bounds(type(self).__name__, control_bounds, self.control_dim)
@@ -63,6 +55,13 @@ class System(ABC):
     def params(self) -> dict[str, float]:
         """A copy of the named parameters."""
         return dict(self._params)
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        params = self.__dict__.get("_params")
+        if params is not None and name in params:  # a parameter: checked, and in a new dict (never mutated)
+            self._params = {**params, name: _number(type(self).__name__, name, value)}
+            return
+        super().__setattr__(name, value)
 
     def __getattr__(self, name: str) -> Any:
         params = self.__dict__.get("_params")
@@ -115,6 +114,17 @@ def check_batch(system: System, x: Any, t: Any = None, what: str = "x") -> None:
     if t is not None and (not isinstance(t, Tensor) or tuple(t.shape) != (x.shape[0],)):
         got = f"shape {tuple(t.shape)}" if isinstance(t, Tensor) else type(t).__name__
         raise ShapeError(f"t must be a tensor of shape ({x.shape[0]},), one time per state of {what}, got {got}")
+
+
+def _number(owner: str, name: str, value: Any) -> float:
+    """A system parameter's value as a finite float, else a `ConfigError` naming it."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{owner} parameter {name!r} must be a number, got {value!r}") from None
+    if not math.isfinite(number):
+        raise ConfigError(f"{owner} parameter {name!r} must be a finite number, got {value!r}")
+    return number
 
 
 def _check_bounds(owner: str, bounds: Bounds | None, m: int) -> Bounds | None:

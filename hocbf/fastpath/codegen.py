@@ -147,22 +147,46 @@ def c_source(spec: StepSpec, step: Traced, rk4: Traced | None = None) -> str:
         body += ["{", *rk_lines, *(f"o[{lay.offset('x_next') + k}] = {e};" for k, e in enumerate(rk_exprs)), "}"]
     lb, ub = _box(spec)
     params = ", ".join(f"const double* restrict {name}" for name in spec.arguments)
-    head, loop = [], ["    for (int64_t i = 0; i < B; ++i) {", *("        " + line for line in body), "    }"]
+    head, loop = [], ["    for (int64_t i = lo; i < hi; ++i) {", *("        " + line for line in body), "    }"]
     if spec.networks:
         head, loop = _tiled(spec, load, body)
-    # states are independent: the loop may run on threads (`threads.set_threads`); the first bad state is the
-    # least index, so the result is the same on any number of threads
+    # states are independent: the range may be split over threads (`threads.set_threads`); the first bad state
+    # is the least index, so the result is the same on any number of threads. Below the threshold no OpenMP
+    # region opens at all: an `omp parallel if(0)` still costs about 1 µs, most of a one-state call.
     least = MIN_TILES_PER_THREAD * network.TILE if spec.networks else MIN_STATES_PER_THREAD
-    loop = [f"    #pragma omp parallel for schedule(static) num_threads(hocbf_threads) "
-            f"if(hocbf_threads > 1 && B >= {least} * hocbf_threads) reduction(min:bad) reduction(+:infeasible)", *loop]
+    align = network.TILE if spec.networks else 1
+    names = ", ".join(spec.arguments)
     return "\n".join([
         C_PRELUDE, closed_form.C_SOURCE, *([dense_qp.DENSE_QP_C] if spec.qp == "dense" else []), *head, THREADS_C,
-        f"int64_t hocbf_step(int64_t B, {params}, double* restrict out) {{",
-        f"    static const double LB[{m}] = {{{', '.join(map(_c_float, lb))}}};",
-        f"    static const double UB[{m}] = {{{', '.join(map(_c_float, ub))}}};",
+        "#ifdef _OPENMP", "#include <omp.h>", "#endif",
+        f"static const double LB[{m}] = {{{', '.join(map(_c_float, lb))}}};",
+        f"static const double UB[{m}] = {{{', '.join(map(_c_float, ub))}}};",
+        f"__attribute__((noinline)) static int64_t hocbf_range(int64_t lo, int64_t hi, {params}, "
+        "double* restrict out, int64_t* restrict infeasible_out) {",
         "    (void)LB; (void)UB; " + " ".join(f"(void){name};" for name in spec.arguments),  # -Wextra: none unused
         "    int64_t bad = INT64_MAX, infeasible = 0;",
         *loop,
+        "    *infeasible_out = infeasible;",
+        "    return bad;",
+        "}",
+        f"int64_t hocbf_step(int64_t B, {params}, double* restrict out) {{",
+        "    int64_t bad = INT64_MAX, infeasible = 0;",
+        "#ifdef _OPENMP",
+        f"    if (hocbf_threads > 1 && B >= {least} * hocbf_threads) {{",
+        "        #pragma omp parallel num_threads(hocbf_threads) reduction(min:bad) reduction(+:infeasible)",
+        "        {",
+        "            const int64_t nt = omp_get_num_threads(), id = omp_get_thread_num();",
+        f"            const int64_t chunk = ((B + nt - 1) / nt + {align - 1}) / {align} * {align};",
+        "            const int64_t lo = id * chunk < B ? id * chunk : B, hi = lo + chunk < B ? lo + chunk : B;",
+        "            if (lo < hi) {",
+        f"                int64_t n_inf = 0; const int64_t b = hocbf_range(lo, hi, {names}, out, &n_inf);",
+        "                bad = b < bad ? b : bad; infeasible += n_inf;",
+        "            }",
+        "        }",
+        "        return bad != INT64_MAX ? bad : -1 - infeasible;",
+        "    }",
+        "#endif",
+        f"    bad = hocbf_range(0, B, {names}, out, &infeasible);",
         "    return bad != INT64_MAX ? bad : -1 - infeasible;",
         "}",
     ])
@@ -188,8 +212,8 @@ def c_network_width(net) -> int:
 def _tiled(spec: StepSpec, load: Callable[[str, int], str], body: list[str]) -> tuple[list[str], list[str]]:
     """The networks' C and the loop over tiles of `network.TILE` states: features, layers, then ``body``."""
     head = [network.C_SOURCE]
-    loop = [f"    for (int64_t i0 = 0; i0 < B; i0 += {network.TILE}) {{",
-            f"        const int64_t nt = B - i0 < {network.TILE} ? B - i0 : {network.TILE};"]
+    loop = [f"    for (int64_t i0 = lo; i0 < hi; i0 += {network.TILE}) {{",
+            f"        const int64_t nt = hi - i0 < {network.TILE} ? hi - i0 : {network.TILE};"]
     features, calls, offset = [], [], 0
     for j, net in enumerate(spec.networks):
         ensemble = isinstance(net.dense, network.DenseEnsemble)

@@ -29,6 +29,7 @@ from ..errors import FastPathWarning
 from .network import versions
 from .plan import EXACT_SOLVERS, Backend, Kernel, QPMode, baked_values, build_kernel, fused_qp
 from .result import FusedResult, raise_if_infeasible
+from .tick import Tick
 from .rollout import FusedStep, fused_step
 from .program import TraceError
 from .explain import fix_for
@@ -41,6 +42,9 @@ if TYPE_CHECKING:
 
 #: the most states the Python backend filters one by one (more go to the autodiff filter)
 PYTHON_MAX_BATCH = 64
+#: after this many retraces caused only by the controller's own assignments, it runs in torch instead (its ``u``
+#: an input of the kernel): a stateful controller (an integrator's state) is not retraced at every call
+STATEFUL_AFTER = 3
 #: why a trace failed, by what it was traced from (`_verdict_key`): a new filter of the same components does not
 #: repeat a failing trace (about 1 s)
 _FAILED_TRACES: dict[tuple, str] = {}
@@ -106,6 +110,9 @@ class FastFilter:
         self._failed: dict[bool, tuple[tuple, str]] = {}
         self._warned = False
         self._rollouts: dict[tuple, Any] = {}
+        self._ticks: dict[bool, Tick] = {}
+        #: retraces caused by the traced controller's assignments alone; at `STATEFUL_AFTER` it runs in torch
+        self._controller_edits, self._controller_in_torch = 0, False
         #: how many times the step was traced (a run-time parameter change does not trace)
         self.traces = 0
         if not lazy and source.controller is not None:
@@ -150,25 +157,60 @@ class FastFilter:
 
     def retrace(self) -> None:
         """Forget the generated code; the next call traces again (after an in-place change)."""
-        self._kernels, self._failed = {}, {}
+        self._kernels, self._failed, self._ticks = {}, {}, {}
         self._rollouts.clear()
 
     def _stamp(self) -> tuple:
-        """What the trace depends on, cheaply: the components' identities, the parameters, the box."""
-        src, system = self.source, self.source.system
-        return (id(system), type(system), tuple(system._params.items()), system.control_bounds, tuple(map(id, src.cbfs)),
-                tuple(tuple(c.c) for c in src.cbfs), id(src.controller), tuple(map(id, src.residuals)),
-                id(src.solver), getattr(src.solver, "policy", None), getattr(src.solver, "slack_weight", None),
-                tuple(versions(res) for res in src.residuals if res is not None))
+        """What the trace depends on (hashable): the components' identities, the parameters, the box."""
+        src = self.source
+        system, cbfs, residuals, solver = src.system, src.cbfs, src.residuals, src.solver
+        return (id(system), type(system), tuple(system._params.items()), system.control_bounds,
+                tuple(map(id, cbfs)), tuple(tuple(c.c) for c in cbfs), id(src.controller), tuple(map(id, residuals)),
+                id(solver), getattr(solver, "policy", None), getattr(solver, "slack_weight", None),
+                tuple(versions(res) for res in residuals if res is not None))
+
+    def _seen(self, learned: bool = True, controller: bool = True) -> tuple:
+        """The components as they are now, read on every call and compared with `==` to the kernel's copy
+        (`_snapshot`): `_stamp`'s contents, and the assignments to their attributes (`hocbf.edits`);
+        ``learned``: the residuals' tensor versions too (the kernel was traced with one); ``controller``: the
+        controller's assignments too (it was traced in, not run in torch)."""
+        src = self.source
+        system, ctrl, solver, residuals = src.system, src.controller, src.solver, src.residuals
+        return (id(system), system._params, system.control_bounds, system._edits,
+                [(c, c.c, c.barrier._edits) for c in src.cbfs], id(ctrl),
+                getattr(ctrl, "_edits", 0) if controller else None,
+                residuals, [versions(r) for r in residuals if r is not None] if learned else None,
+                solver, getattr(solver, "policy", None), getattr(solver, "slack_weight", None))
+
+    def _snapshot(self, kernel: Kernel) -> tuple:
+        """`_seen` for ``kernel``, its mutable parts copied (lists a user may change in place: the constants)."""
+        learned = any(r is not None for r in self.source.residuals)
+        seen = list(self._seen(learned, not kernel.torch_controller))
+        seen[1], seen[7] = dict(seen[1]), list(seen[7])
+        seen[4] = [(c, list(cc), edits) for c, cc, edits in seen[4]]
+        return tuple(seen)
+
+    def _current(self, kernel: Kernel) -> bool:
+        """Whether ``kernel`` was traced from the components as they are now (the check on every call)."""
+        seen = self._seen(*kernel.seen_flags)
+        if kernel.seen == seen:
+            return kernel.baked is None or kernel.baked == baked_values(kernel.params)
+        if kernel.seen[:6] + kernel.seen[7:] == seen[:6] + seen[7:]:  # only the traced controller's attributes
+            self._controller_edits += 1
+            if self._controller_edits >= STATEFUL_AFTER and not self._controller_in_torch:
+                self._controller_in_torch = True
+                warnings.warn(f"hocbf: controller {self.source.controller.name} assigns its attributes between "  # type: ignore[union-attr]
+                              "calls (a stateful controller): it now runs in torch and its u enters the generated "
+                              "code as an input, instead of a retrace at each change", FastPathWarning, stacklevel=5)
+        return False
 
     # set-up ------------------------------------------------------------------------------------
     def _ensure(self, given: bool = False) -> Kernel | None:
         """The kernel (``given``: ``k`` as an input) for the components as they are now, or ``None``."""
-        stamp = self._stamp()
         kernel = self._kernels.get(given)
-        if kernel is not None and kernel.stamp == stamp and (kernel.baked is None or
-                                                              kernel.baked == baked_values(kernel.params)):
+        if kernel is not None and self._current(kernel):
             return kernel
+        stamp = self._stamp()
         failed = self._failed.get(given)
         if failed is not None and failed[0] == stamp:
             return None
@@ -179,8 +221,15 @@ class FastFilter:
         key = _verdict_key(self.source, given, self.qp_mode, self.backend)
         if key is not None and key in _FAILED_TRACES:  # the same components failed to trace before
             return self._fall_back(given, stamp, _FAILED_TRACES[key])
+        ctrl = self.source.controller
+        edits = getattr(ctrl, "_edits", 0)
         try:
-            kernel = build_kernel(self.source, stamp, self.qp_mode, self.backend, given)
+            kernel = build_kernel(self.source, stamp, self.qp_mode, self.backend, given or self._controller_in_torch)
+            if not kernel.torch_controller and getattr(ctrl, "_edits", 0) != edits:
+                # it assigned its own attributes while traced: a stateful controller, whose traced copy would
+                # freeze its state; it runs in torch at each call, as in the autodiff filter
+                self._controller_in_torch = True
+                kernel = build_kernel(self.source, stamp, self.qp_mode, self.backend, True)
         except (TraceError, BuildError) as exc:
             why = str(exc)
             fix = fix_for(why)
@@ -194,6 +243,8 @@ class FastFilter:
             problem = disagreement(self.source, kernel, self._execute, self._extra_inputs)
             if problem:
                 return self._fall_back(given, stamp, problem)
+        kernel.seen = self._snapshot(kernel)
+        kernel.seen_flags = (kernel.seen[8] is not None, kernel.seen[6] is not None)  # after validation: a barrier that assigns its attributes in h is settled
         self._kernels[given] = kernel
         return kernel
 
@@ -229,6 +280,26 @@ class FastFilter:
                  params: Mapping[str, object] | None = None) -> Tensor:
         """The filtered input ``(B, m)``."""
         return self.filter(x, t, u_nominal, params).u
+
+    def tick(self, x: Any, t: float, u_nominal: Any = None, out: Any = None) -> tuple[Any, int] | None:
+        """One state ``x: (n,)`` on the kernel's own buffers (`Tick`): ``(u: (m,) numpy, status)``, or ``None``
+        where the batch path must run (no C kernel, the QP not fused, a torch residual, a non-finite row)."""
+        given = u_nominal is not None or self.source.controller is None
+        if given and u_nominal is None:
+            return None  # no controller and no u_nominal: the batch path raises the error
+        tick = self._ticks.get(given)
+        if tick is None or tick.kernel is not self._kernels.get(given) or not self._current(tick.kernel):
+            try:
+                kernel = self._ensure(given)
+            except (ShapeError, NonFiniteError, UserCodeError):
+                return None
+            if kernel is None or not Tick.takes(kernel):
+                return None
+            tick = self._ticks[given] = Tick(kernel, self.source.system.state_dim, self.source.system.control_dim)
+        ran = tick(x, t, u_nominal, out)
+        if ran is not None and ran[1] and getattr(self.source.solver, "policy", "slack") == "raise":
+            raise_if_infeasible(torch.tensor([ran[1]]), 1)
+        return ran
 
     def constraints(self, x: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Stacked rows ``A: (B, q, m)``, ``b: (B, q)`` and barrier values ``h: (B, q)``."""

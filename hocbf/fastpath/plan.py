@@ -48,6 +48,10 @@ class Kernel:
     networks: str = "no learned residual"
     #: the fused networks' layers (`network.packed_weights`), the kernel's input ``w``
     weights: Tensor | None = None
+    #: the components as they were traced (`FastFilter._snapshot`), compared on every call
+    seen: tuple = ()
+    #: `FastFilter._seen`'s arguments for this kernel: (a learned residual, the controller traced in)
+    seen_flags: tuple = (True, True)
 
     def __post_init__(self) -> None:
         layout = self.spec.layout(False)
