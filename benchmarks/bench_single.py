@@ -60,6 +60,18 @@ def test_single_default(benchmark):
     benchmark(filt, x, t)
 
 
+def test_single_step(benchmark):
+    """The default filter's ``step``: one numpy state in, ``u`` as numpy out (a control loop's tick)."""
+    filt = default_filter()
+    xs, ts = exactness_states(200, 1)
+    got = np.stack([filt.step(xs[i].numpy()) for i in range(200)])[:, 0]
+    z = states(1)[0][0].numpy()
+    benchmark.group = GROUP
+    benchmark.extra_info = {"states": 1, "target": {"max_us_per_state": 5},
+                            "max_error_vs_autodiff": float(np.abs(got - _exact(xs)).max()), **exactness_counts(xs)}
+    benchmark(filt.step, z)
+
+
 def test_single_numpy_qpsolvers(benchmark):
     xs, _ = exactness_states(200, 1)
     got = np.array([numpy_qpsolvers_step(x)[0] for x in xs.numpy()])
