@@ -237,7 +237,7 @@ def run_benchmarks(json_path: Path, study: bool, extra: list[str]) -> None:
     """``pytest benchmarks --benchmark-only --benchmark-json=...`` (without the study benchmark: ``-k``); the JSON
     replaces ``json_path`` only when the run succeeded."""
     fresh = json_path.with_name(json_path.name + ".new")
-    cmd = [sys.executable, "-m", "pytest", "benchmarks", "--benchmark-only", f"--benchmark-json={fresh}",
+    cmd = [sys.executable, "-m", "pytest", "-n", "0", "benchmarks", "--benchmark-only", f"--benchmark-json={fresh}",
            "-p", "no:cacheprovider", *([] if study else ["-k", "not study"]), *extra]
     print("running:", " ".join(cmd), flush=True)
     result = subprocess.run(cmd, cwd=ROOT, env={**os.environ, "OMP_NUM_THREADS": "1"})

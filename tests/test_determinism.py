@@ -26,6 +26,7 @@ def first(tmp_path_factory):
     return out, quick_run(out)
 
 
+@pytest.mark.slow
 def test_same_study_and_seed_give_the_same_table_bit_for_bit(first, tmp_path):
     out1, table1 = first
     # whatever ran before must not matter: other global seeds, another thread count, used random streams
@@ -58,6 +59,7 @@ def test_same_study_and_seed_give_the_same_table_bit_for_bit(first, tmp_path):
                 assert np.array_equal(r1[method][key], r2[method][key]), (cell, method, key)
 
 
+@pytest.mark.slow
 def test_a_different_seed_changes_the_table(first, tmp_path):
     """The seed is not ignored: another study seed gives other training, so another learned row."""
     _, table1 = first

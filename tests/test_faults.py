@@ -92,6 +92,7 @@ def finished_cells(out: Path, name: str = "results.parquet") -> list[str]:
     return list((pd.read_parquet(path) if path.suffix == ".parquet" else pd.read_csv(path))["cell"].unique())
 
 
+@pytest.mark.slow
 def test_sigkill_mid_run_then_resume_keeps_every_finished_cell(tmp_path):
     study = tmp_path / "study.toml"
     study.write_text(STUDY)

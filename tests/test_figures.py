@@ -195,6 +195,7 @@ def test_coinciding_violation_markers_stay_visible(box_circle_run, tmp_path, mon
     assert sizes == sorted(sizes, reverse=True) and len(set(sizes)) == 3  # the one on top is the smallest
 
 
+@pytest.mark.slow
 def test_the_gif_is_large_with_one_panel_per_method(box_circle_run):
     from PIL import Image
 

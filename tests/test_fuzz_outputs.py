@@ -75,6 +75,7 @@ cells = st.lists(st.fixed_dictionaries({"fault": st.sampled_from(sorted(FAULTS))
                  min_size=1, max_size=3, unique_by=lambda c: json.dumps(c, sort_keys=True))
 
 
+@pytest.mark.slow
 @settings(FUZZ, max_examples=40)
 @given(cells=cells)
 def test_cells_that_raise_fail_at_load_or_are_recorded_never_crash(tmp_path_factory, cells):
@@ -122,6 +123,7 @@ def _files(out) -> dict[str, bytes]:
     return {p.relative_to(out).as_posix(): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
 
 
+@pytest.mark.slow
 @settings(FUZZ, max_examples=60)
 @given(contents=contents, overwrite=st.booleans(), resume=st.booleans())
 def test_random_folder_contents_are_refused_untouched_or_only_ours_change(tmp_path_factory, reference, contents,

@@ -60,6 +60,7 @@ def _train(history: int):
         return train_residuals(plant, filt, _starts, cfg, goal=BoxGoal((2.5, 2.5), 0.25))
 
 
+@pytest.mark.slow
 def test_history_learns_an_actuator_lag_better():
     """Lag τ = 0.6 s: the remainder depends on the lagged input; 2 past steps cut the held-out RMSE 4x
     (measured 0.0117 without history, 0.0030 with 2 steps, against 0.026 for the nominal model)."""

@@ -106,6 +106,7 @@ def _starts(n: int, gen: torch.Generator) -> torch.Tensor:
     return torch.cat([p, th[:, None]], 1)
 
 
+@pytest.mark.slow
 @slow_without_fast
 def test_experiment3_learned_with_margin_is_strictly_safe():
     """The paper's configuration; 50 seeded starts: strict h >= 0 on >= 96% with the margin.

@@ -41,6 +41,7 @@ def heldout_errors(result, cbf, oracle):
             rms(learned.gain - exact.gain), rms(nominal.gain - exact.gain), rem.sigma.shape)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("change", [{"L": 0.13}, {"u": 0.7}], ids=["L=0.13", "u=0.7"])
 def test_learned_top_derivative_beats_nominal_tenfold(change):
     """Experiment 1's static obstacle, held-out states vs the exact real h'': measured 29x (L) and 34x (u) here."""
@@ -56,6 +57,7 @@ def test_learned_top_derivative_beats_nominal_tenfold(change):
     assert result.rmse[0]["rows"] > 500 and result.seconds > 0
 
 
+@pytest.mark.slow
 def test_multi_input_sigma_is_learned():
     """Double integrator, real mass 1.5 (nominal 1): Σ is (B, 2) and within 6% (RMS) of the exact L_A L_f h."""
     nominal = hocbf.make_system("double-integrator")
@@ -70,6 +72,7 @@ def test_multi_input_sigma_is_learned():
     assert nominal_err > 10 * learned
 
 
+@pytest.mark.slow
 def test_deterministic_under_the_seed():
     nominal = hocbf.make_system("unicycle")
     real = nominal.with_params(u=0.7)

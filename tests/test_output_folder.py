@@ -182,6 +182,7 @@ def test_every_start_inside_the_obstacle_warns(tmp_path):
         Study.from_file(path)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", [1, 2])
 def test_a_cell_that_fails_at_run_time_is_recorded_and_the_others_finish(tmp_path, workers):
     study = small(sweep={"cells": [{"u": 0.6}, {"L": 0.0}, {"u": 0.8}]})  # not checked: L = 0 fails in the run
@@ -267,6 +268,7 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="parent-death signal: Linux")
 def test_sigkill_of_the_driver_kills_its_workers_and_resource_tracker(tmp_path):
     raw = {**SMALL, "integration": {"dt": 0.01, "steps": 2_000_000, "stop_on_goal": False}, "evaluation": {"starts": 2, "methods": ["none"]},
@@ -300,6 +302,7 @@ def test_sigkill_of_the_driver_kills_its_workers_and_resource_tracker(tmp_path):
         log.close()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", ["1", "2"])
 def test_sigterm_is_handled_like_sigint(tmp_path, workers):
     raw = {**SMALL, "integration": {"dt": 0.01, "steps": 600}, "sweep": {"cells": [{"u": 0.6}, {"u": 0.7},

@@ -167,6 +167,7 @@ class StopAfter(RayExecutor):
             outcomes.close()
 
 
+@pytest.mark.slow  # a local Ray head: about 40 s each
 @needs_ray
 def test_ray_sweep_equals_local(head, study_file, local_table, tmp_path, capsys):
     local_out, local = local_table
@@ -186,6 +187,7 @@ def test_ray_sweep_equals_local(head, study_file, local_table, tmp_path, capsys)
     assert not list(out.glob(".*.tmp"))
 
 
+@pytest.mark.slow  # a local Ray head: about 40 s each
 @needs_ray
 def test_local_run_resumed_on_ray(head, study_file, local_table, tmp_path, monkeypatch):
     _, local = local_table
@@ -209,6 +211,7 @@ def test_local_run_resumed_on_ray(head, study_file, local_table, tmp_path, monke
     pd.testing.assert_frame_equal(reproducible(results_io.read_results(tmp_path)), reproducible(local))
 
 
+@pytest.mark.slow  # a local Ray head: about 40 s each
 @needs_ray
 def test_ray_run_resumed_locally(head, study_file, local_table, tmp_path, monkeypatch):
     _, local = local_table

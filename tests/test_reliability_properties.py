@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import torch
 from hypothesis import HealthCheck, assume, given, note, settings
 from hypothesis import strategies as st
@@ -46,6 +47,7 @@ def double_integrator_filters(draw):
     return sys, cbfs, ctrl, x[safe], t[safe]
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(double_integrator_filters(), st.sampled_from(["active-set", "daqp", "piqp"]))
 def test_filter_solution_satisfies_every_row_it_reports_feasible(case, solver):
@@ -85,6 +87,7 @@ def test_closed_form_filter_is_feasible_exactly_when_the_box_allows(states, r, L
     assert bool((uu.abs() <= bound).all())
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(double_integrator_filters())
 def test_filter_leaves_a_safe_nominal_input_alone(case):
@@ -98,6 +101,7 @@ def test_filter_leaves_a_safe_nominal_input_alone(case):
         torch.testing.assert_close(res.u[inside], k[inside], atol=1e-6, rtol=0)
 
 
+@pytest.mark.slow
 @SETTINGS
 @given(double_integrator_filters())
 def test_zero_residuals_give_the_nominal_filter_exactly(case):

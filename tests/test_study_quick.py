@@ -16,7 +16,9 @@ def test_every_paper_study_is_shipped():
     assert {p.stem for p in STUDIES} >= {"experiment1", "experiment2", "experiment3", "sweep-speed"}
 
 
-@pytest.mark.parametrize("path", STUDIES, ids=lambda p: p.stem)
+# experiment 1 in the fast suite, every other shipped study (10-40 s each) in the slow one
+@pytest.mark.parametrize("path", [pytest.param(p, marks=() if p.stem == "experiment1" else pytest.mark.slow)
+                                  for p in STUDIES], ids=lambda p: p.stem)
 def test_quick_run(path, tmp_path, capsys):
     if 'name = "policy"' in path.read_text():
         pytest.importorskip("sb3_contrib", reason="the policy controller needs the rl extra")

@@ -92,6 +92,7 @@ def test_rows_count_what_the_rollouts_did(full_run):
             assert row["goal_rate"] == float(a["reached_goal"].mean())
 
 
+@pytest.mark.slow
 def test_interrupted_run_resumes_to_the_same_table(full_run, tmp_path, monkeypatch):
     _, uninterrupted = full_run
     calls, real_run_cell = interrupt_at_cell(monkeypatch)

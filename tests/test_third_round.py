@@ -322,6 +322,7 @@ cells = [{ mode = 0.0 }, { mode = {mode} }, { mode = 3.0 }]
 """
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers, mode, raised", [("1", "1.0", "SystemExit(3)"), ("2", "1.0", "SystemExit(3)"),
                                                    ("2", "2.0", "KeyboardInterrupt")])
 def test_a_plugin_calling_sys_exit_fails_its_cell_and_the_run_says_so(tmp_path, workers, mode, raised):

@@ -118,6 +118,7 @@ def test_a_full_disk_in_run_and_resume_names_the_file_and_keeps_the_finished_cel
     assert list(results.read_results(out)["cell"]) == ["u=0.6"] * 2 + ["u=0.8"] * 2
 
 
+@pytest.mark.slow
 def test_a_full_disk_in_plot_names_the_figure_and_records_those_written(tmp_path, monkeypatch, capsys):
     from hocbf.cli import main
     from hocbf.study import results
@@ -138,6 +139,7 @@ def test_a_full_disk_in_plot_names_the_figure_and_records_those_written(tmp_path
     assert not list((out / "figures").iterdir()) if (out / "figures").exists() else True
 
 
+@pytest.mark.slow
 def test_animated_gifs_are_recorded_so_the_next_run_takes_the_folder(tmp_path, capsys):
     pytest.importorskip("PIL")
     from hocbf.cli import main

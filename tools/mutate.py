@@ -187,7 +187,7 @@ def run_tests(copy: Path, tests: tuple[str, ...], timeout: float) -> tuple[str, 
     """``("pass" | "fail" | "timeout", seconds, the output's tail)`` of pytest on ``tests`` in ``copy``."""
     env = {**os.environ, "PYTHONPATH": f"{copy}{os.pathsep}{copy / '_pp'}", "HOCBF_CACHE_DIR": str(copy / ".kernels"),
            "MPLBACKEND": "Agg", "OMP_NUM_THREADS": "1", "PYTHONDONTWRITEBYTECODE": "1"}
-    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", "--hypothesis-seed=0", *tests]
+    cmd = [sys.executable, "-m", "pytest", "-n", "0", "-x", "-q", "-p", "no:cacheprovider", "--hypothesis-seed=0", *tests]
     start = time.perf_counter()
     try:
         out = subprocess.run(cmd, cwd=copy, env=env, capture_output=True, text=True, timeout=timeout)
