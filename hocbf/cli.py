@@ -108,7 +108,7 @@ def _render(args: argparse.Namespace) -> int:
 
     try:
         path = render_run(Path(args.out), cell=args.cell, start=args.start, methods=args.method, fmt=args.format,
-                          frames=args.frames, path=None if args.to is None else Path(args.to),
+                          frames=args.frames, path=args.to,  # a string: a trailing / means a folder
                           imports=_imports(args, args.out))
     except NoGLError as exc:  # a headless machine without EGL/OSMesa: nothing to draw with, not a failure
         print(f"hocbf render: skipped: {exc}", file=sys.stderr)
@@ -271,7 +271,8 @@ def parser() -> argparse.ArgumentParser:
                              "(default png)")
     render.add_argument("--frames", type=int, help="frames (default: 6 in a strip, 60 in a GIF)")
     render.add_argument("--to", metavar="FILE",
-                        help="the file to write (default: OUT/figures/render-<cell>-start<i>.<format>)")
+                        help="the file to write (default: OUT/figures/render-<cell>-start<i>.<format>; a folder: "
+                             "that file name in it; a name without a suffix gets .<format>)")
     _import_option(render, "the run folder")
     render.set_defaults(func=_render)
 

@@ -1,4 +1,4 @@
-"""`writable_file`: where a command will write its one output file, checked before any work is done."""
+"""`writable_file`: where a command will write its one output file, checked before any work is done; `umask`."""
 from __future__ import annotations
 
 import os
@@ -31,3 +31,11 @@ def writable_file(out: str, default: str, what: str, suffix: str = "") -> Path:
     except OSError as exc:
         raise ConfigError(f"{what} {path} cannot be written ({exc.strerror or exc}); pick another path") from None
     return path
+
+
+def umask() -> int:
+    """The process's umask (read by setting it and setting it back): files written through a temporary file get
+    ``0o666 & ~umask()``, the mode ``open()`` would give them (mkstemp makes 0600)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask

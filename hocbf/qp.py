@@ -134,6 +134,15 @@ def violation(problem: QPProblem, u: Tensor) -> Tensor:
     return (problem.b.to(u) - (problem.A.to(u) @ u[..., None])[..., 0]).clamp_min(0.0)
 
 
+def clip_to_box(problem: QPProblem, u: Tensor) -> Tensor:
+    """``u: (B, m)`` clipped to ``lb <= u <= ub`` (the box is hard under every policy; a solver meets it only to
+    its tolerance, as the generated C's ``fmin(fmax(u, lb), ub)`` does): the gradient passes where ``u`` is inside."""
+    if problem.lb is None and problem.ub is None:
+        return u
+    lb, ub = problem.bounds()
+    return torch.clamp(u, lb.to(u), ub.to(u))
+
+
 def too_many_rows(solver: QPBackend, q: int) -> str | None:
     """The error for a backend that takes fewer rows than ``q`` (``None`` when it takes them): the one check
     of the row limit, made when a `SafetyFilter` chooses its backend (`hocbf.solver_choice.choose_solver`) and by
@@ -196,9 +205,10 @@ class QPBackend(ABC):
                 "policy='least-violation' or 'slack' returns a relaxed solution instead"
             )
         status = torch.where(result.status == OPTIMAL, OPTIMAL, RELAXED).to(torch.int64)
-        # an optimal u meets its rows to rounding: its violation is 0
-        viol = torch.where((status == OPTIMAL)[:, None], 0.0, violation(problem, result.u))
-        return QPResult(u=result.u, status=status, violation=viol)
+        u = clip_to_box(problem, result.u)
+        # an optimal u meets its rows to rounding: its violation is 0; else what the clipped u does
+        viol = torch.where((status == OPTIMAL)[:, None], 0.0, violation(problem, u))
+        return QPResult(u=u, status=status, violation=viol)
 
     def least_violation(self, problem: QPProblem) -> QPResult:
         """Both stages on unit-normal rows: ``u: (B, m)``, ``status: (B,)`` (stage 1's, where infeasible)."""

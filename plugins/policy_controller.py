@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from hocbf import ConfigError, Controller, System
+from hocbf import ConfigError, Controller, NonFiniteError, System
 
 #: ``algo`` names and where their class lives
 ALGOS = {"TRPO": "sb3_contrib", "PPO": "stable_baselines3", "A2C": "stable_baselines3", "SAC": "stable_baselines3",
@@ -181,8 +181,17 @@ class PolicyController(Controller):
 
     @torch.no_grad()
     def __call__(self, x: Tensor, t: Tensor) -> Tensor:
+        """``π(x)`` (or ``π([x, t])``) for ``x: (B, n)``, ``t: (B,)``: ``(B, m)``; a NaN/inf state is a
+        `NonFiniteError` naming it (the policy's distribution would raise a bare ``ValueError``)."""
         policy = self.model.policy
         obs = self.observation(x, t).to(torch.float32)
+        bad = ~torch.isfinite(obs).all(1)  # in the policy's float32: 1e300 is inf there
+        if bool(bad.any()):
+            i = int(torch.nonzero(bad)[0])
+            when = f", t = {float(t.reshape(-1)[i])}" if self.with_time else ""
+            raise NonFiniteError(f"controller 'policy' ({self.path}): state {i} ({int(bad.sum())} of {len(bad)}) is "
+                                 f"NaN/inf (or beyond float32, the policy's dtype): x = {x[i].tolist()}{when}; the "
+                                 "policy needs a finite state (check the plant, or the estimate, that gave it)")
         u = policy._predict(obs, deterministic=True).to(x.dtype).reshape(x.shape[0], -1)
         return torch.clamp(u, self.low.to(x), self.high.to(x))
 

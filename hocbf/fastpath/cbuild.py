@@ -6,9 +6,11 @@ source), another compiler or another machine sharing the folder can never load a
 The cache is the user's own: its folder is kept ``0700`` and must belong to the user, and only a library
 this cache built is loaded. Each build records the SHA-256 of the ``.so`` beside it (``k<key>.so.sha256``);
 before ``dlopen`` (which runs a library's constructors) the library and its record must belong to the user,
-be writable by no one else, and match. Anything else (a truncated, bit-flipped or planted file, one without
-the expected symbols) is rebuilt, with a `CacheWarning` where a record existed. An unusable cache folder
-falls back, with a `CacheWarning`, to a private temporary one.
+be writable by no one else, and match; after it, the library must have the symbols the caller needs (by default
+every function the source defines with external linkage, `exported`). Anything else (a truncated, bit-flipped or
+planted file, one without the expected symbols) is rebuilt, with a `CacheWarning` where a record existed; a fresh
+build without them is a `BuildError`. An unusable cache folder falls back, with a `CacheWarning`, to a private
+temporary one.
 Set ``HOCBF_CACHE_DIR`` to move the cache, ``HOCBF_CC`` (or ``CC``) to pick the compiler, and
 ``HOCBF_CFLAGS_STRICT=1`` to build with `STRICT_FLAGS` (``-Wall -Wextra -Werror``, as CI does).
 
@@ -17,10 +19,12 @@ read by `c_source`; only what depends on a kernel (its sizes, its straight-line 
 """
 from __future__ import annotations
 
+import _ctypes
 import ctypes
 import hashlib
 import os
 import platform
+import re
 import shutil
 import stat
 import subprocess
@@ -28,6 +32,7 @@ import sys
 import sysconfig
 import tempfile
 import warnings
+from collections.abc import Sequence
 from functools import lru_cache
 from pathlib import Path
 
@@ -124,22 +129,55 @@ def cache_key(source: str, cc: str) -> str:
     return hashlib.sha256("\0".join(parts).encode()).hexdigest()[:32]
 
 
+#: C comments, and preprocessor lines with their continuations: stripped before `exported` looks for definitions
+_C_NOISE = re.compile(r"/\*.*?\*/|//[^\n]*|^[ \t]*#(?:[^\n]*\\\n)*[^\n]*", re.S | re.M)
+#: a function definition at the start of a line: ``type name(params) {`` (the parameters may span lines)
+_C_DEFINITION = re.compile(r"^(?P<head>[A-Za-z_][\w \t*]*?[\s*])(?P<name>[A-Za-z_]\w*)\s*\([^;{}]*\)\s*\{", re.M)
+#: what a definition's head or name must not be for the function to be exported
+_C_NOT_EXPORTED = {"static", "inline", "extern", "typedef", "if", "for", "while", "switch", "return", "else", "do"}
+
+
+def exported(source: str) -> tuple[str, ...]:
+    """The functions ``source`` defines at file scope with external linkage (not ``static``, not ``inline``), in
+    order: the symbols a library built from it must have (those the loaders look up, ``hocbf_step`` ...)."""
+    text = _C_NOISE.sub("", source)
+    names = [m["name"] for m in _C_DEFINITION.finditer(text)
+             if not (_C_NOT_EXPORTED & set(m["head"].replace("*", " ").split()) or m["name"] in _C_NOT_EXPORTED)]
+    return tuple(dict.fromkeys(names))
+
+
+def missing_symbols(lib: ctypes.CDLL, symbols: Sequence[str]) -> list[str]:
+    """The names of ``symbols`` that ``lib`` does not define."""
+    return [name for name in symbols if not hasattr(lib, name)]
+
+
+def _unload(lib: ctypes.CDLL) -> None:
+    """``dlclose`` ``lib`` where the platform has it: a later ``dlopen`` of its path then loads the file there now,
+    not this library again."""
+    close = getattr(_ctypes, "dlclose", None)
+    if close is not None:
+        close(lib._handle)
+
+
 _loaded: dict[str, ctypes.CDLL] = {}
 #: the private folder used once the cache folder proved unwritable (for this process)
 _fallback: list[Path] = []
 
 
-def build(source: str) -> ctypes.CDLL:
-    """The shared library of ``source``, compiled on first use and then loaded from the cache."""
+def build(source: str, symbols: Sequence[str] | None = None) -> ctypes.CDLL:
+    """The shared library of ``source``, compiled on first use and then loaded from the cache; it has ``symbols``
+    (``None``: every function ``source`` exports, `exported`), else a cached file is rebuilt and a fresh build is
+    a `BuildError`."""
     cc = compiler()
     if cc is None:
         raise BuildError("no C compiler found (set HOCBF_CC or CC, or install gcc)")
     key = cache_key(source, cc)
     if key in _loaded:
         return _loaded[key]
+    need = exported(source) if symbols is None else tuple(symbols)
     folder = _fallback[0] if _fallback else cache_dir()
     try:
-        lib = _cached(folder, key, source, cc)
+        lib = _cached(folder, key, source, cc, need)
     except OSError as exc:  # an unwritable or broken cache folder: build privately, once per process
         if _fallback:
             raise BuildError(f"cannot build a kernel in {folder}: {exc}") from exc
@@ -147,28 +185,37 @@ def build(source: str) -> ctypes.CDLL:
         warnings.warn(f"hocbf kernel cache {folder} is not usable ({type(exc).__name__}: {exc}); building in "
                       f"{_fallback[0]} for this process (set HOCBF_CACHE_DIR to a writable folder)", CacheWarning,
                       stacklevel=2)
-        lib = _cached(_fallback[0], key, source, cc)
+        lib = _cached(_fallback[0], key, source, cc, need)
     _loaded[key] = lib
     return lib
 
 
-def _cached(folder: Path, key: str, source: str, cc: str) -> ctypes.CDLL:
-    """Load ``k{key}.so`` from ``folder`` where its recorded hash matches, else compile it and load what was built."""
+def _cached(folder: Path, key: str, source: str, cc: str, symbols: Sequence[str] = ()) -> ctypes.CDLL:
+    """Load ``k{key}.so`` from ``folder`` where its recorded hash matches and it has ``symbols``, else compile it
+    and load what was built."""
     private_folder(folder)
     lib = folder / f"k{key}.so"
     if lib.exists() or lib.is_symlink():
         problem = untrusted(lib)
         if problem is None:
             try:
-                return ctypes.CDLL(str(lib))
+                loaded = ctypes.CDLL(str(lib))
             except OSError as exc:  # matched its record, yet does not load: rebuild it
                 problem = f"it does not load ({exc})"
+            else:
+                missing = missing_symbols(loaded, symbols)
+                if not missing:
+                    return loaded
+                _unload(loaded)
+                # matched its record, yet is another library (replaced, record and all): rebuild it
+                problem = (f"it has no symbol {', '.join(missing)}, which the kernel of this source defines: "
+                           "not the library built from it")
         if problem != _NO_RECORD:
             warnings.warn(f"hocbf kernel cache: {lib} is not loaded: {problem}; rebuilding it", CacheWarning,
                           stacklevel=3)
         lib.unlink(missing_ok=True)
         _record(lib).unlink(missing_ok=True)
-    return _compile(folder, lib, source, cc)
+    return _compile(folder, lib, source, cc, symbols)
 
 
 #: the problem `untrusted` reports for a library this cache did not record (an older cache, a planted file)
@@ -221,8 +268,8 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
-def _compile(folder: Path, lib: Path, source: str, cc: str) -> ctypes.CDLL:
-    """Compile ``source`` into ``lib`` (and its hash record), and load the file that was built."""
+def _compile(folder: Path, lib: Path, source: str, cc: str, symbols: Sequence[str] = ()) -> ctypes.CDLL:
+    """Compile ``source`` into ``lib`` (and its hash record), and load the file that was built (with ``symbols``)."""
     with tempfile.TemporaryDirectory(dir=folder) as tmp:
         src = Path(tmp) / "kernel.c"
         src.write_text(source)
@@ -238,6 +285,11 @@ def _compile(folder: Path, lib: Path, source: str, cc: str) -> ctypes.CDLL:
             loaded = ctypes.CDLL(str(out))  # what this process built, whatever a concurrent build writes
         except OSError as exc:
             raise BuildError(f"{cc} built {lib}, but it does not load: {exc}") from exc
+        missing = missing_symbols(loaded, symbols)
+        if missing:  # not cached: the next call compiles again
+            _unload(loaded)
+            raise BuildError(f"{cc} built {lib}, but it has no symbol {', '.join(missing)}, which the source "
+                             "defines: a compiler (HOCBF_CC or CC) that hides or renames symbols cannot build kernels")
         os.replace(out, lib)  # atomic: a concurrent build of the same key is harmless
         os.replace(record, _record(lib))
     return loaded

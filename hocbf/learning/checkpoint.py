@@ -1,7 +1,7 @@
 """Checkpoints of trained residuals: weights, standardization, margin and the config to rebuild them.
 
 A checkpoint is a plain dict of tensors, strings and numbers, written atomically with
-``torch.save`` and read with ``torch.load(weights_only=True)`` (no pickled code). It records the
+``torch.save`` (with the mode the umask gives, as the results) and read with ``torch.load(weights_only=True)`` (no pickled code). It records the
 nominal system (name and parameters) and the barrier (name and repr) each residual was trained
 for; loading it for another system or barrier is refused.
 """
@@ -19,19 +19,27 @@ from typing import Any
 import torch
 
 from hocbf.barrier import Barrier
+from hocbf.output_path import umask
 from hocbf.chain import HOCBF
 from hocbf.errors import CheckpointError
 from hocbf.system import System
 
 from .features import Features, StateFeatures
 from .history import HistoryResidual
-from .mlp import MLPResidual
+from .mlp import DTYPES, MLPResidual
 from .trust import LearningWarning
 
 FORMAT = "hocbf.residuals"
 VERSION = 1
 #: what every residual's config holds (`MLPResidual.config`)
 CONFIG_KEYS = ("relative_degree", "control_dim", "in_dim", "orders", "hidden", "activation", "dtype")
+#: the config's counts: each an integer >= 1 where present (``history``/``state_dim`` only in a history residual)
+COUNT_KEYS = ("relative_degree", "control_dim", "in_dim", "members", "history", "state_dim")
+#: the facts of ``meta`` that `load_residuals` checks against the system and the barrier it is given
+SYSTEM_FACTS, BARRIER_FACTS = ("system", "params"), ("barrier", "barrier_repr")
+#: how to come by a checkpoint that carries them
+RETRAIN = ("retrain (hocbf train, hocbf.learning.fit_log) or save a residual made by MLPResidual.for_hocbf with "
+           "hocbf.learning.save_residuals: both record the system and barrier it is for")
 
 
 def save_residuals(path: str | os.PathLike, residuals: Sequence[MLPResidual],
@@ -50,6 +58,7 @@ def save_residuals(path: str | os.PathLike, residuals: Sequence[MLPResidual],
     os.close(fd)
     try:
         torch.save(payload, tmp)
+        os.chmod(tmp, 0o666 & ~umask())  # mkstemp makes 0600: give the file the mode open() would (as results)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -91,11 +100,86 @@ def read_checkpoint(path: str | os.PathLike) -> tuple[list[dict[str, Any]], dict
             problem = f"missing {missing}" if missing else "meta or features not a table"
             raise CheckpointError(f"{path} is a damaged hocbf checkpoint: residual {i} has a malformed config "
                                   f"({problem})")
+        if not isinstance(cfg.get("meta"), dict):  # hocbf writes it in every checkpoint, a hand-made model's too
+            raise CheckpointError(f"{path} residual {i} has no meta in its config (the system and barrier it was "
+                                  "trained for), so it cannot be checked against the HOCBF it is loaded for; "
+                                  f"refusing it: {RETRAIN}")
+        _check_config(path, i, cfg)
+        _check_size(path, i, cfg, entry["state_dict"])
     return entries, extra
 
 
+def _count(value: object) -> bool:
+    """Whether ``value`` is an integer >= 1 (``True`` is not a count)."""
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 1
+
+
+def _check_config(path: Path, i: int, cfg: dict[str, Any]) -> None:
+    """Refuse counts that are not integers >= 1 (``"2"``, ``2.5``, ``true``, ``0``), ``hidden`` that is not a
+    list of them, and an ``orders`` other than ``"all"``/``"top"``: by field, value and the type expected."""
+    for key in COUNT_KEYS:
+        if key in ("members", "history", "state_dim") and cfg.get(key) is None and (
+                key != "state_dim" or not cfg.get("history")):
+            continue  # absent where optional: one network (before ensembles), no history
+        value = cfg.get(key)
+        if not _count(value):
+            raise CheckpointError(f"{path} is a damaged hocbf checkpoint: residual {i} has {key} = {value!r} "
+                                  f"({type(value).__name__}); it must be an integer >= 1")
+    hidden = cfg["hidden"]
+    if not isinstance(hidden, list) or not all(_count(w) for w in hidden):
+        raise CheckpointError(f"{path} is a damaged hocbf checkpoint: residual {i} has hidden = {hidden!r}; it must "
+                              "be a list of layer widths, each an integer >= 1")
+    if cfg["orders"] not in ("all", "top"):
+        raise CheckpointError(f"{path} is a damaged hocbf checkpoint: residual {i} has orders = {cfg['orders']!r}; "
+                              "it must be 'all' or 'top'")
+    state_dim = cfg["meta"].get("state_dim")
+    if state_dim is not None and not _count(state_dim):
+        raise CheckpointError(f"{path} is a damaged hocbf checkpoint: residual {i} has meta.state_dim = "
+                              f"{state_dim!r} ({type(state_dim).__name__}); it must be an integer >= 1")
+
+
+def _check_size(path: Path, i: int, cfg: dict[str, Any], state: Any) -> None:
+    """Refuse a config (checked by `_check_config`) that implies more bytes of weights and buffers than the
+    checkpoint stores: every one is in its state dict, so a larger network is a damaged config (``hidden =
+    [1e5, 1e5]`` asked for 40 GB); checked before any allocation."""
+    if not isinstance(state, dict):
+        return  # not a state dict: load_state_dict names it
+    members, m = cfg.get("members") or 1, cfg["control_dim"]
+    n_delta = cfg["relative_degree"] if cfg["orders"] == "all" else 1
+    widths = [cfg["in_dim"], *cfg["hidden"], n_delta + m]
+    params = members * sum((a + 1) * b for a, b in zip(widths[:-1], widths[1:]))
+    buffers = 2 * cfg["in_dim"] + 2 * n_delta + m + 1 + (n_delta + m + 3 if members > 1 else 0)  # float64
+    itemsize = torch.empty((), dtype=DTYPES.get(cfg["dtype"], torch.float64)).element_size()
+    implied = params * itemsize + buffers * 8
+    stored = sum(v.numel() * v.element_size() for v in state.values() if isinstance(v, torch.Tensor))
+    if implied > stored:
+        raise CheckpointError(
+            f"{path} is a damaged hocbf checkpoint: residual {i}'s config (in_dim = {cfg['in_dim']}, hidden = "
+            f"{cfg['hidden']}, members = {members}, {n_delta + m} outputs, {cfg['dtype']}) implies {params:,} "
+            f"weights, {_size(implied)} with its buffers, but the checkpoint stores {_size(stored)} of tensors; a "
+            f"checkpoint holds every weight, so its config is corrupt (refused before allocating it): {RETRAIN}")
+
+
+def _size(n: int) -> str:
+    """``n`` bytes, readable: ``"7.5 KB"``, ``"40.0 GB"``."""
+    for unit in ("bytes", "KB", "MB", "GB"):
+        if n < 1000 or unit == "GB":
+            return f"{n} {unit}" if unit == "bytes" else f"{n:.1f} {unit}"
+        n /= 1000
+    return f"{n:.1f} TB"  # pragma: no cover
+
+
 def _check_target(path: Path, i: int, meta: dict[str, Any], system: System | None, barrier: Barrier | None) -> None:
-    if system is not None and meta.get("system") is not None:
+    """Refuse a residual trained for another system or barrier than those given, or whose ``meta`` lacks the
+    facts to tell (a model saved without `MLPResidual.for_hocbf`, or an edited checkpoint): no check is skipped."""
+    lacking = [k for k in SYSTEM_FACTS if system is not None and meta.get(k) is None] + [
+        k for k in BARRIER_FACTS if barrier is not None and meta.get(k) is None]
+    if lacking:
+        target = " and ".join(w for w, keys in (("system", SYSTEM_FACTS), ("barrier", BARRIER_FACTS))
+                              if set(keys) & set(lacking))
+        raise CheckpointError(f"{path} residual {i}: its meta lacks {lacking}, so it cannot be checked against "
+                              f"the {target} it is loaded for; refusing it: {RETRAIN}")
+    if system is not None:
         if meta["system"] != system.name or meta.get("params") != system.params:
             raise CheckpointError(
                 f"{path} residual {i} was trained for system {meta['system']} with {meta.get('params')}, not "
@@ -103,7 +187,7 @@ def _check_target(path: Path, i: int, meta: dict[str, Any], system: System | Non
         if meta.get("state_dim") not in (None, system.state_dim):
             raise CheckpointError(f"{path} residual {i} expects state_dim {meta['state_dim']}, {system.name} has "
                                   f"{system.state_dim}")
-    if barrier is not None and meta.get("barrier") is not None:
+    if barrier is not None:
         if meta["barrier"] != barrier.name or meta.get("barrier_repr") != repr(barrier):
             raise CheckpointError(f"{path} residual {i} was trained for barrier {meta.get('barrier_repr')}, not "
                                   f"{barrier!r}; retrain for this barrier")
@@ -171,7 +255,7 @@ def load_residuals(path: str | os.PathLike, cbfs: HOCBF | Sequence[HOCBF] | None
     out = []
     for i, entry in enumerate(entries):
         cfg = entry["config"]
-        meta = cfg.get("meta") or {}
+        meta = cfg["meta"]  # a dict: read_checkpoint refuses a config without one
         barrier = barriers[i] if barriers is not None else None
         _check_target(path, i, meta, system, barrier)
         if cbfs is not None and cfg["relative_degree"] != cbfs[i].relative_degree:

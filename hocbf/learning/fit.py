@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,10 +31,17 @@ from .checkpoint import save_residuals
 from .history import history_rows
 from .targets import Targets, differentiate
 from .trainer import TrainConfig, finish, fit_residual, new_residual, set_trust_level, training_context
-from .trust import model_checks, model_findings, warn
+from .trust import LearningWarning, model_checks, model_findings, warn
 
 if TYPE_CHECKING:
     import pandas as pd
+
+
+#: a log's value above this in size is refused: its square (or its product with
+#: g(x) up to 1e4) overflows float64
+HUGE = math.sqrt(np.finfo(np.float64).max) / 1e4
+#: a logged time step off from the nominal model's by more than this factor either way warns about its units
+TIME_UNITS_FACTOR = 100.0
 
 
 @dataclass
@@ -94,6 +102,7 @@ def read_log(log: str | os.PathLike | pd.DataFrame, system: System, *, time: str
         raise LogError(f"{where}: has no rows")
     values = {}
     for c in needed:
+        _check_dtype(df[c], c, where)
         try:
             col = pd.to_numeric(df[c], errors="coerce").to_numpy(dtype=np.float64)
         except (TypeError, ValueError):  # cells that are not even text (nested objects)
@@ -105,6 +114,13 @@ def read_log(log: str | os.PathLike | pd.DataFrame, system: System, *, time: str
             shown = repr(value) if isinstance(value, str) else str(value)
             raise LogError(f"{where}: row {i} column {c!r} is {shown}: every t, x, u must be a finite "
                            f"number ({int(bad.sum())} such row(s) in that column)")
+        huge = np.abs(col) > HUGE
+        if huge.any():
+            i = int(np.nonzero(huge)[0][0])
+            kind = "time" if c == time else "state" if c in state else "input"
+            raise LogError(f"{where}: row {i} column {c!r} ({kind}) is {col[i]:g}: values above {HUGE:.3g} in size "
+                           f"overflow float64 in the fit's products (squares, g(x)·u) ({int(huge.sum())} such "
+                           "row(s) in that column); fix or drop that row, or check the column's units")
         values[c] = col
     if run is not None and run in df.columns:
         labels = df[run].to_numpy()
@@ -133,6 +149,56 @@ def read_log(log: str | os.PathLike | pd.DataFrame, system: System, *, time: str
     x = np.stack([values[c] for c in state], 1)
     u = np.stack([values[c] for c in control], 1)
     return Log(t, x, u, run_ids.astype(np.int64))
+
+
+def _check_dtype(column: pd.Series, name: str, where: str) -> None:
+    """A `LogError` naming ``name`` and its dtype unless the column holds real numbers (or text/objects, whose
+    cells are parsed one by one); booleans are refused, in the column's dtype or as cells, rather than read as 0/1."""
+    import pandas as pd
+
+    dtype = column.dtype
+    if pd.api.types.is_bool_dtype(dtype) or pd.api.types.is_complex_dtype(dtype) or not (
+            pd.api.types.is_numeric_dtype(dtype) or pd.api.types.is_object_dtype(dtype)
+            or pd.api.types.is_string_dtype(dtype)):
+        raise LogError(f"{where}: column {name!r} has dtype {dtype}, not real numbers: every t, x, u column must "
+                       "be numeric (convert it, e.g. a boolean to the input value it stands for)")
+    if pd.api.types.is_object_dtype(dtype):
+        flags = np.fromiter((isinstance(v, (bool, np.bool_)) for v in column), dtype=bool, count=len(column))
+        if flags.any():
+            i = int(np.nonzero(flags)[0][0])
+            raise LogError(f"{where}: row {i} column {name!r} (dtype {dtype}) is the boolean {column.iloc[i]!r}, "
+                           "not a number: every t, x, u must be a finite number")
+
+
+def check_time_units(log: Log, system: System, where: str = "the log", time: str = "t") -> float | None:
+    """The median logged state change per step over the median ``|f(x) + g(x)u|·dt`` of the nominal model (steps
+    within a run, ``x, u`` of ``log``: ``(N, n)``, ``(N, m)``), or ``None`` where it is undefined; a
+    `LearningWarning` naming the factor where it is off by more than `TIME_UNITS_FACTOR` either way."""
+    same = log.run[1:] == log.run[:-1]  # (N-1,): steps that stay in one run
+    if not same.any():
+        return None
+    with torch.no_grad():
+        rate = system.dynamics(torch.from_numpy(log.x[:-1][same]), torch.from_numpy(log.t[:-1][same]),
+                               torch.from_numpy(log.u[:-1][same])).numpy()
+    dt = np.diff(log.t)[same]
+    predicted = np.linalg.norm(rate, axis=1) * dt
+    moved = np.linalg.norm(np.diff(log.x, axis=0)[same], axis=1)
+    ok = np.isfinite(predicted) & np.isfinite(moved)
+    if not ok.any():
+        return None
+    a, b = float(np.median(moved[ok])), float(np.median(predicted[ok]))
+    if not (a > 0 and b > 0 and math.isfinite(a / b)):
+        return None
+    ratio = a / b
+    if ratio > TIME_UNITS_FACTOR or ratio < 1 / TIME_UNITS_FACTOR:
+        factor = max(ratio, 1 / ratio)
+        fix = f"divide it by {factor:.3g}" if ratio < 1 else f"multiply it by {factor:.3g}"
+        warnings.warn(
+            f"{where}: the time column {time!r} looks off by a factor of about {factor:.3g}: over a logged step "
+            f"(median dt {float(np.median(dt)):.3g}) the states change by {a:.3g}, while {system.name}'s nominal "
+            f"model moves them by {b:.3g} in that time (medians over {int(ok.sum())} steps); if {time!r} is not in "
+            f"the model's time unit (seconds), {fix}", LearningWarning, stacklevel=3)
+    return ratio
 
 
 def run_bounds(run: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -261,6 +327,7 @@ def fit_log(log: str | os.PathLike | pd.DataFrame, system: System | SafetyFilter
         if cbf.system is not system and (cbf.system.name != system.name or cbf.system.params != system.params):
             raise ConfigError(f"fit_log: {cbf} is built on {cbf.system!r}, not the given system {system!r}")
     parsed = read_log(log, system, time=time, state=state, control=control, run=run)
+    check_time_units(parsed, system, str(log) if not hasattr(log, "columns") else "the log", time)
     passes = epochs if epochs is not None else config.epochs * config.rounds
     with training_context(config.num_threads, quiet=not config.progress):
         windows: list[int] = []

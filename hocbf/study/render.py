@@ -7,6 +7,7 @@ of the robot inset); on any other plant the same frames are drawn by matplotlib.
 """
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +20,7 @@ import numpy as np  # noqa: E402
 from matplotlib.animation import FuncAnimation, PillowWriter  # noqa: E402
 
 from ..errors import ConfigError  # noqa: E402
+from ..output_path import writable_file  # noqa: E402
 from . import results  # noqa: E402
 from . import style as st  # noqa: E402
 from .config import Cell, StudyConfig  # noqa: E402
@@ -74,10 +76,11 @@ class Recorded:
 
 
 def render_run(out: Path, cell: str | None = None, start: int | None = None, methods: Sequence[str] | None = None,
-               fmt: str = "png", frames: int | None = None, path: Path | None = None, size: int = SIZE,
+               fmt: str = "png", frames: int | None = None, path: str | os.PathLike | None = None, size: int = SIZE,
                imports: Sequence[str] = ()) -> Path:
     """Frames of rollout ``start`` of ``cell`` (default: the first cell, the first start unsafe under nominal)
-    under ``methods`` into ``path`` (default ``OUT/figures/render-<cell>-start<i>.<fmt>``); the written path.
+    under ``methods`` into ``path`` (default ``OUT/figures/render-<cell>-start<i>.<fmt>``; a folder: that file
+    name in it; no suffix: ``.<fmt>`` added, see `destination`); the written path.
 
     `hocbf.study.render_gl.NoGLError` where a MuJoCo plant's run cannot be drawn for want of OpenGL. The run's
     own imports are not run (``imports``: `hocbf.study.plots.load_run`)."""
@@ -108,17 +111,35 @@ def render_run(out: Path, cell: str | None = None, start: int | None = None, met
     ks = np.unique(np.linspace(0, last, min(n, last + 1)).round().astype(int))
     if fmt == "png":
         ks = _with_moments(ks, [min(r.closest(), last) for r in rolls if r.h is not None and r.h.min() < 0])
+    default = f"render-{cell_slugs(config.cells)[the_cell.index]}-start{i}.{fmt}"
+    target = out / "figures" / default if path is None else destination(path, default, fmt)
     xlim, ylim = _window(config, arrays, rolls)
     frame, engine = _frame_maker(config, the_cell, rolls, xlim, ylim, size)
     images = [[frame(r.upto(k), float(t[k]), r.method) for k in ks] for r in rolls]
-    if path is None:
-        path = out / "figures" / f"render-{cell_slugs(config.cells)[the_cell.index]}-start{i}.{fmt}"
     title = f"{config.name} — {the_cell.name}: start {i}, {engine}"
     times = [float(t[k]) for k in ks]
-    (_strip if fmt == "png" else _gif)(images, rolls, list(ks), times, title, Path(path))
-    if Path(path).resolve().is_relative_to(out.resolve()):
-        results.record_figures(out, [Path(path)])  # a fresh run deletes it
-    return Path(path)
+    (_strip if fmt == "png" else _gif)(images, rolls, list(ks), times, title, target)
+    if target.resolve().is_relative_to(out.resolve()):
+        results.record_figures(out, [target])  # a fresh run deletes it
+    return target
+
+
+def destination(path: str | os.PathLike, default: str, fmt: str) -> Path:
+    """The file ``--to path`` writes, resolved before any drawing: a folder (existing, or a path ending in ``/``)
+    gets ``default`` in it, a name without a suffix gets ``.<fmt>``; the other format's suffix is refused, and so
+    is a path that cannot be written (`hocbf.output_path.writable_file`)."""
+    text = os.fspath(path)
+    if not text.strip():
+        raise ConfigError("--to is empty: give the file to write, e.g. render.png, or a folder")
+    name = Path(text)
+    if not (text.endswith(("/", os.sep)) or name.is_dir()):
+        suffix = name.suffix.lower()
+        if suffix in {f".{f}" for f in FORMATS} - {f".{fmt}"}:
+            raise ConfigError(f"--to {text}: a {suffix} file, but --format {fmt} writes a .{fmt}; name it "
+                              f"{name.with_suffix('.' + fmt)} or pass --format {suffix[1:]}")
+        if suffix != f".{fmt}":
+            text = f"{text}.{fmt}"
+    return writable_file(text, default, "--to")
 
 
 def _with_moments(ks: np.ndarray, moments: list[int]) -> np.ndarray:

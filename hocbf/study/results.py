@@ -28,6 +28,7 @@ import pandas as pd
 
 from .. import __version__
 from ..errors import ConfigError, DiskFullError
+from ..output_path import umask
 from . import provenance
 from .config import StudyConfig
 
@@ -51,7 +52,7 @@ def atomic_write(path: Path, write: Callable[[Any], None], binary: bool = True) 
     try:
         with os.fdopen(fd, "wb" if binary else "w") as fh:
             write(fh)
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600: give the file the mode open() would
+        os.chmod(tmp, 0o666 & ~umask())  # mkstemp makes 0600: give the file the mode open() would
         os.replace(tmp, path)
     except BaseException as exc:
         if os.path.exists(tmp):
@@ -78,12 +79,6 @@ def disk_full(path: Path, exc: BaseException) -> DiskFullError | None:
                           "space and run the command again (hocbf run --resume keeps the finished cells)")
     error.errno, error.path = exc.errno, Path(path)  # (not .filename: OSError would print that instead)
     return error
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 def prepare_folder(out: Path) -> None:
