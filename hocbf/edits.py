@@ -20,5 +20,6 @@ class Edited:
         if name[:1] == "_":
             return
         declared = getattr(self, "runtime_params", ())
-        if not isinstance(declared, (tuple, list)) or name not in declared:
-            self.__dict__["_edits"] = self.__dict__.get("_edits", 0) + 1
+        store = getattr(self, "__dict__", None)  # None: a subclass with __slots__ only (never retraced on edits)
+        if store is not None and (not isinstance(declared, (tuple, list)) or name not in declared):
+            store["_edits"] = store.get("_edits", 0) + 1

@@ -41,6 +41,7 @@ def robot_log(runs: int = 6, steps: int = 300, seed: int = 0) -> pd.DataFrame:
     return pd.concat(frames, ignore_index=True)
 
 
+@pytest.mark.slow
 def test_fit_log_writes_a_checkpoint_that_learned_the_real_model(tmp_path):
     nominal, real, bar, cbf = _scene()
     log = robot_log()

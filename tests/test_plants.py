@@ -255,6 +255,7 @@ def study(**changes) -> Study:
     return Study(parse_study(raw, "plants.toml"))
 
 
+@pytest.mark.slow
 def test_model_plant_study_gives_todays_table_through_the_plant_loop(tmp_path, monkeypatch):
     today = study().run(tmp_path / "a", progress=False)
     step_loop(monkeypatch)  # the [plant] study steps its plant: filter, RK4 and bookkeeping call by call
