@@ -298,8 +298,12 @@ class SafetyFilter:
         given = [("x", x, n)] + ([] if u_nominal is None else [("u_nominal", u_nominal, m)])
         batch = []
         for name, value, size in given:
-            value = torch.as_tensor(np.asarray(value.detach() if isinstance(value, Tensor) else value,
-                                               dtype=np.float64))
+            try:
+                value = torch.as_tensor(np.asarray(value.detach().cpu() if isinstance(value, Tensor) else value,
+                                                   dtype=np.float64))
+            except (TypeError, ValueError) as exc:
+                raise ShapeError(f"step takes {name} as {size} numbers (one state, shape ({size},)), got "
+                                 f"{type(value).__name__}: {exc}") from None
             if value.numel() != size:
                 raise ShapeError(f"step takes {name} of {size} numbers (one state, shape ({size},)), got "
                                  f"shape {tuple(value.shape)}")

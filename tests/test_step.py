@@ -114,6 +114,16 @@ def test_step_bad_input_is_named():
         given.step(np.array([-2.0, -2.0, 0.7]), 0.0, np.array([np.nan]))
     with pytest.raises(ShapeError, match="u_nominal of 1"):
         given.step(np.array([-2.0, -2.0, 0.7]), 0.0, np.zeros(2))
+    with pytest.raises(ShapeError, match="x as 3 numbers"):
+        filt.step("abc")
+
+
+def test_step_takes_a_tensor_that_requires_grad_and_float32_without_a_graph():
+    filt = paper_filter()
+    x = torch.tensor([-2.0, -1.0, 0.7], dtype=torch.float64, requires_grad=True)
+    want = filt.step(x.detach().numpy())
+    assert np.array_equal(filt.step(x), want)
+    assert np.abs(filt.step(x.detach().float()) - want).max() <= 1e-6
 
 
 def test_step_reads_run_time_parameters_at_each_call():

@@ -11,7 +11,7 @@ import ctypes
 
 import numpy as np
 
-from ..errors import NonFiniteError, ShapeError
+from ..errors import NonFiniteError
 from .plan import Kernel
 
 
@@ -52,9 +52,8 @@ class Tick:
             self.x[:] = x
             if u_nominal is not None:
                 self.k[:] = u_nominal
-        except ValueError as exc:
-            which, want = ("x", self.n) if np.size(x) != self.n else ("u_nominal", self.m)
-            raise ShapeError(f"step takes {which} of {want} numbers (one state, shape ({want},)): {exc}") from None
+        except (ValueError, TypeError, RuntimeError):  # a wrong size, a tensor that requires grad, ...: the batch
+            return None  # path converts what it can and names what it cannot
         if u_nominal is not None and not np.isfinite(self.k).all():
             raise NonFiniteError(f"u_nominal is NaN/inf: {self.k.tolist()} at x = {self.x.tolist()}; the filter "
                                  "needs a finite nominal input")
