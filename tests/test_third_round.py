@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -454,3 +455,20 @@ def test_resume_is_not_refused_after_editing_only_plot_or_quick(tmp_path, monkey
     study.write_text(text.replace("steps = 5\n", "steps = 6\n", 1))
     with pytest.raises(ConfigError, match="another configuration"):
         resume()
+
+
+def test_resume_is_refused_across_an_edited_import_given_on_the_command_line(tmp_path, monkeypatch, capsys):
+    """``--import exiter.py`` (not in the study file) is fingerprinted like ``[study] imports``."""
+    from hocbf.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "exiter.py").write_text(EXITER)
+    study = tmp_path / "exiter.toml"
+    study.write_text(EXIT_STUDY.replace("{mode}", "2.5").replace('imports = ["exiter.py"]\n', ""))
+    run = ["run", str(study), "--out", str(tmp_path / "out"), "--import", "exiter.py", "--no-plot"]
+    assert main(run) == 0
+    assert main([*run, "--resume"]) == 0  # nothing changed
+    capsys.readouterr()
+    (tmp_path / "exiter.py").write_text(EXITER.replace("clamp(-1, 1)", "clamp(-0.5, 0.5)"))
+    assert main([*run, "--resume"]) != 0
+    assert re.search(r"--resume refused: .*exiter.py' changed .*--force", capsys.readouterr().err)
