@@ -311,11 +311,11 @@ class SafetyFilter:
         with torch.no_grad():
             result = self.filter(batch[0], torch.full((1,), float(t), dtype=torch.float64),
                                  batch[1] if u_nominal is not None else None)
-        u = result.u[0].numpy()
-        if out is not None:
-            out[...] = u
-            u = out
-        return u.copy() if out is None else u, int(result.status[0])
+        u, status = result.u[0].numpy(), int(result.status[0])
+        if out is None:
+            return u.copy(), status
+        out[...] = u
+        return out, status
 
     def fused_step(self, system: System, dt: float) -> FusedRollout | None:
         """The filter and one RK4 step of ``system`` fused by the accelerator (for `simulate`); else ``None``."""

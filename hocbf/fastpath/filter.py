@@ -169,6 +169,10 @@ class FastFilter:
                 id(solver), getattr(solver, "policy", None), getattr(solver, "slack_weight", None),
                 tuple(versions(res) for res in residuals if res is not None))
 
+    #: positions in `_seen`: the system's parameters, the barriers' entries, the controller's assignments, the
+    #: residuals and their versions (``None`` in a kernel's snapshot where it was not traced with them)
+    _PARAMS, _CBFS, _CONTROLLER_EDITS, _RESIDUALS, _VERSIONS = 1, 4, 6, 7, 8
+
     def _seen(self, learned: bool = True, controller: bool = True) -> tuple:
         """The components as they are now, read on every call and compared with `==` to the kernel's copy
         (`_snapshot`): `_stamp`'s contents, and the assignments to their attributes (`hocbf.edits`);
@@ -186,16 +190,18 @@ class FastFilter:
         """`_seen` for ``kernel``, its mutable parts copied (lists a user may change in place: the constants)."""
         learned = any(r is not None for r in self.source.residuals)
         seen = list(self._seen(learned, not kernel.torch_controller))
-        seen[1], seen[7] = dict(seen[1]), list(seen[7])
-        seen[4] = [(c, list(cc), edits) for c, cc, edits in seen[4]]
+        seen[self._PARAMS], seen[self._RESIDUALS] = dict(seen[self._PARAMS]), list(seen[self._RESIDUALS])
+        seen[self._CBFS] = [(c, list(cc), edits) for c, cc, edits in seen[self._CBFS]]
         return tuple(seen)
 
     def _current(self, kernel: Kernel) -> bool:
         """Whether ``kernel`` was traced from the components as they are now (the check on every call)."""
-        seen = self._seen(*kernel.seen_flags)
-        if kernel.seen == seen:
+        traced = kernel.seen
+        seen = self._seen(traced[self._VERSIONS] is not None, traced[self._CONTROLLER_EDITS] is not None)
+        if traced == seen:
             return kernel.baked is None or kernel.baked == baked_values(kernel.params)
-        if kernel.seen[:6] + kernel.seen[7:] == seen[:6] + seen[7:]:  # only the traced controller's attributes
+        k = self._CONTROLLER_EDITS
+        if traced[:k] + traced[k + 1:] == seen[:k] + seen[k + 1:]:  # only the traced controller's attributes
             self._controller_edits += 1
             if self._controller_edits >= STATEFUL_AFTER and not self._controller_in_torch:
                 self._controller_in_torch = True
@@ -243,8 +249,7 @@ class FastFilter:
             problem = disagreement(self.source, kernel, self._execute, self._extra_inputs)
             if problem:
                 return self._fall_back(given, stamp, problem)
-        kernel.seen = self._snapshot(kernel)
-        kernel.seen_flags = (kernel.seen[8] is not None, kernel.seen[6] is not None)  # after validation: a barrier that assigns its attributes in h is settled
+        kernel.seen = self._snapshot(kernel)  # after validation: a barrier that assigns its attributes in h is settled
         self._kernels[given] = kernel
         return kernel
 

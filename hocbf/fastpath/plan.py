@@ -50,8 +50,6 @@ class Kernel:
     weights: Tensor | None = None
     #: the components as they were traced (`FastFilter._snapshot`), compared on every call
     seen: tuple = ()
-    #: `FastFilter._seen`'s arguments for this kernel: (a learned residual, the controller traced in)
-    seen_flags: tuple = (True, True)
 
     def __post_init__(self) -> None:
         layout = self.spec.layout(False)
