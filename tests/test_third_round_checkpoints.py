@@ -126,7 +126,8 @@ def test_a_mistyped_count_is_named_with_its_value_and_type(tmp_path, key, value)
         refused(path, cbfs, "residual 0", f"{key} = {value!r}", f"({type(value).__name__})", "integer >= 1")
 
 
-@pytest.mark.parametrize("key, value", [("hidden", ["4"]), ("hidden", 4), ("hidden", [4.0]), ("orders", "some")])
+@pytest.mark.parametrize("key, value", [("hidden", ["4"]), ("hidden", 4), ("hidden", [4.0]), ("orders", "some"),
+                                        ("dtype", []), ("dtype", "float16")])  # dtype []: found by test_fuzz_checkpoint
 def test_a_malformed_hidden_or_orders_is_named(tmp_path, key, value):
     path = edited(tmp_path, lambda cfg: cfg.update({key: value}))
     refused(path, [CBF], "residual 0", f"{key} = {value!r}")

@@ -129,6 +129,10 @@ def _check_config(path: Path, i: int, cfg: dict[str, Any]) -> None:
     if not isinstance(hidden, list) or not all(_count(w) for w in hidden):
         raise CheckpointError(f"{path} is a damaged hocbf checkpoint: residual {i} has hidden = {hidden!r}; it must "
                               "be a list of layer widths, each an integer >= 1")
+    dtype = cfg.get("dtype")
+    if not isinstance(dtype, str) or dtype not in DTYPES:
+        raise CheckpointError(f"{path} is a damaged hocbf checkpoint: residual {i} has dtype = {dtype!r}; it must "
+                              f"be one of {sorted(DTYPES)}")
     if cfg["orders"] not in ("all", "top"):
         raise CheckpointError(f"{path} is a damaged hocbf checkpoint: residual {i} has orders = {cfg['orders']!r}; "
                               "it must be 'all' or 'top'")
@@ -149,7 +153,7 @@ def _check_size(path: Path, i: int, cfg: dict[str, Any], state: Any) -> None:
     widths = [cfg["in_dim"], *cfg["hidden"], n_delta + m]
     params = members * sum((a + 1) * b for a, b in zip(widths[:-1], widths[1:]))
     buffers = 2 * cfg["in_dim"] + 2 * n_delta + m + 1 + (n_delta + m + 3 if members > 1 else 0)  # float64
-    itemsize = torch.empty((), dtype=DTYPES.get(cfg["dtype"], torch.float64)).element_size()
+    itemsize = torch.empty((), dtype=DTYPES[cfg["dtype"]]).element_size()
     implied = params * itemsize + buffers * 8
     stored = sum(v.numel() * v.element_size() for v in state.values() if isinstance(v, torch.Tensor))
     if implied > stored:
