@@ -365,7 +365,7 @@ class FastFilter:
         extra = [kernel.params.vector()] if kernel.params_only else self._extra_inputs(kernel, x, t, u_nominal)
         if kernel.c is not None:
             x, t = x.contiguous(), t.contiguous()
-            out = torch.empty(B, kernel.width, dtype=torch.float64)
+            out = kernel.out.get(B, kernel.width)
             if extra:
                 code = kernel.c(B, x.data_ptr(), t.data_ptr(), *[e.data_ptr() for e in extra], out.data_ptr())
             else:

@@ -15,6 +15,7 @@ from ..chain import sample_states
 from ..errors import ConfigError, ShapeError
 from ..params import RunTimeParams
 from . import dense_qp, network
+from .buffer import OutputBuffer
 from . import closed_form as fused
 from .codegen import CFunction, StepSpec, c_kernel, py_kernel
 from .program import TraceError
@@ -59,6 +60,7 @@ class Kernel:
         self.params_only = self.arguments == ["x", "t", "p"]
         self.residual = "r" in self.spec.inputs
         self.torch_controller = "k" in self.spec.inputs
+        self.out = OutputBuffer()  # the batch path's output rows, reused across calls of one batch size
 
 
 def dense_fusable(m: int, q: int) -> bool:
