@@ -10,6 +10,11 @@
 #define HOCBF_QP_TOL 1e-12
 #define HOCBF_QP_DEP 1e-18
 
+/* fmax and fmin with their NaN rule (a NaN argument loses to a number), inlined: libm's are calls through
+   the PLT, 18% of a 20-row QP's time */
+static inline double hocbf_fmax(double a, double b) { return (b > a || a != a) ? b : a; }
+static inline double hocbf_fmin(double a, double b) { return (b < a || a != a) ? b : a; }
+
 /* the part h = Qᵀc of c in the span of the orthonormal rows Q[0..na) and the rest z (twice, for
    orthogonality to rounding) */
 static void hocbf_gi_project(int n, int na, double Q[][HOCBF_QP_MAXN], const double *c, double *h, double *z) {
@@ -44,13 +49,13 @@ static int hocbf_gi(int n, int nc, const double *C, const double *d, const doubl
     double lam[HOCBF_QP_MAXN], h[HOCBF_QP_MAXN], z[HOCBF_QP_MAXN], r[HOCBF_QP_MAXN], norm[HOCBF_QP_MAXC];
     int W[HOCBF_QP_MAXN], in[HOCBF_QP_MAXC], na = 0;
     double scale = 1.0;
-    for (int i = 0; i < n; ++i) { x[i] = x0[i]; scale = fmax(scale, fabs(x0[i])); }
+    for (int i = 0; i < n; ++i) { x[i] = x0[i]; scale = hocbf_fmax(scale, fabs(x0[i])); }
     for (int j = 0; j < nc; ++j) {
         double s = 0.0;
         for (int i = 0; i < n; ++i) s += C[j * n + i] * C[j * n + i];
         norm[j] = sqrt(s);
         in[j] = 0;
-        if (norm[j] > 0) scale = fmax(scale, fabs(d[j]) / norm[j]);
+        if (norm[j] > 0) scale = hocbf_fmax(scale, fabs(d[j]) / norm[j]);
     }
     double tol = HOCBF_QP_TOL * scale;
     for (int j = 0; j < nc; ++j)
@@ -86,7 +91,7 @@ static int hocbf_gi(int n, int nc, const double *C, const double *d, const doubl
         }
         if (ok) {
             for (int a = 0; a < na; ++a) {
-                lam[a] = fmax(lam[a], 0.0);
+                lam[a] = hocbf_fmax(lam[a], 0.0);
                 for (int i = 0; i < n; ++i) x[i] += r[a] * Q[a][i];
             }
             break;
@@ -136,7 +141,7 @@ static int hocbf_gi(int n, int nc, const double *C, const double *d, const doubl
             for (int a = 0; a < na; ++a)
                 if (r[a] > 0 && lam[a] / r[a] < t1) { t1 = lam[a] / r[a]; l = a; }
             if (!isfinite(t1) && !isfinite(t2)) return 2;
-            double t = fmin(t1, t2);
+            double t = hocbf_fmin(t1, t2);
             if (isfinite(t2))
                 for (int i = 0; i < n; ++i) x[i] += t * z[i];
             for (int a = 0; a < na; ++a) lam[a] -= t * r[a];
@@ -209,7 +214,7 @@ static int hocbf_dense_slack(int m, int q, const double *k, const double *An, co
     for (int i = 0; i < n; ++i) x0[i] = i < m ? k[i] : 0.0;
     int status = hocbf_gi(n, nc, C, d, x0, x, 0, 0);
     for (int i = 0; i < m; ++i) u[i] = x[i];
-    for (int j = 0; j < q; ++j) s[j] = fmax(x[m + j] * iw, 0.0);
+    for (int j = 0; j < q; ++j) s[j] = hocbf_fmax(x[m + j] * iw, 0.0);
     return status;
 }
 
@@ -225,11 +230,11 @@ static int hocbf_dense_pdas(int m, int q, const double *An, const double *bn, co
     double L[HOCBF_QP_MAXM][HOCBF_QP_MAXM], y[HOCBF_QP_MAXM];
     int F[HOCBF_QP_MAXM];
     double scale = 1.0;
-    for (int i = 0; i < m; ++i) scale = fmax(scale, fabs(c[i]));
-    for (int j = 0; j < q; ++j) scale = fmax(scale, fabs(bn[j]));
+    for (int i = 0; i < m; ++i) scale = hocbf_fmax(scale, fabs(c[i]));
+    for (int j = 0; j < q; ++j) scale = hocbf_fmax(scale, fabs(bn[j]));
     double tol = HOCBF_QP_TOL * scale, tie = 1e-3 * tol;
     if (!warm)
-        for (int i = 0; i < m; ++i) { u[i] = fmin(fmax(c[i], lb[i]), ub[i]); bs[i] = 0; }
+        for (int i = 0; i < m; ++i) { u[i] = hocbf_fmin(hocbf_fmax(c[i], lb[i]), ub[i]); bs[i] = 0; }
     for (int j = 0; j < q; ++j) {
         double v = bn[j];
         for (int i = 0; i < m; ++i) v -= An[j * m + i] * u[i];
@@ -338,27 +343,34 @@ static int hocbf_box_infeasible(int m, int q, const double *A, const double *b, 
     return 0;
 }
 
-/* rows whose largest entry lies outside [1e-100, 1e100], scaled by a power of two (exact) to [0.5, 1): the
-   same constraints, whose sums of squares neither overflow nor underflow; the other rows as they are */
-static void hocbf_dense_scale(int m, int q, const double *A, const double *b, double *As, double *bs) {
+/* whether some row's largest entry lies outside [1e-100, 1e100]; if so, every row into As, bs, those rows scaled
+   by a power of two (exact) to [0.5, 1): the same constraints, whose sums of squares neither overflow nor
+   underflow. Otherwise nothing is written (the caller keeps A, b: no copy on the common path) */
+static int hocbf_dense_scale(int m, int q, const double *A, const double *b, double *As, double *bs) {
+    int e[HOCBF_QP_MAXQ], any = 0;
     for (int j = 0; j < q; ++j) {
         double amax = 0.0;
-        for (int i = 0; i < m; ++i) amax = fmax(amax, fabs(A[j * m + i]));
-        int e = 0;
-        if (amax > 0 && isfinite(amax) && (amax < 1e-100 || amax > 1e100)) frexp(amax, &e);
-        for (int i = 0; i < m; ++i) As[j * m + i] = ldexp(A[j * m + i], -e);
-        bs[j] = ldexp(b[j], -e);
+        for (int i = 0; i < m; ++i) amax = hocbf_fmax(amax, fabs(A[j * m + i]));
+        e[j] = 0;
+        if (amax > 0 && isfinite(amax) && (amax < 1e-100 || amax > 1e100)) { frexp(amax, &e[j]); any = 1; }
     }
+    if (!any) return 0;
+    for (int j = 0; j < q; ++j) {
+        for (int i = 0; i < m; ++i) As[j * m + i] = e[j] ? ldexp(A[j * m + i], -e[j]) : A[j * m + i];
+        bs[j] = e[j] ? ldexp(b[j], -e[j]) : b[j];
+    }
+    return 1;
 }
 
 __attribute__((unused)) static int hocbf_dense_qp(int m, int q, const double *k, const double *A_raw,
                           const double *b_raw, const double *lb, const double *ub, int policy, double rho,
                           double *u, double *viol) {
     double An[HOCBF_QP_MAXQ * HOCBF_QP_MAXM], bn[HOCBF_QP_MAXQ], norm[HOCBF_QP_MAXQ];
-    double A[HOCBF_QP_MAXQ * HOCBF_QP_MAXM] = {0}, b[HOCBF_QP_MAXQ] = {0};  /* zeroed: gcc cannot see the scaling fills them */
+    double A_scaled[HOCBF_QP_MAXQ * HOCBF_QP_MAXM], b_scaled[HOCBF_QP_MAXQ];
     int V[HOCBF_QP_MAXQ], warm;
     signed char bs[HOCBF_QP_MAXM];
-    hocbf_dense_scale(m, q, A_raw, b_raw, A, b);
+    const int scaled = hocbf_dense_scale(m, q, A_raw, b_raw, A_scaled, b_scaled);
+    const double *A = scaled ? A_scaled : A_raw, *b = scaled ? b_scaled : b_raw;
     int status = hocbf_box_infeasible(m, q, A, b, lb, ub) ? 2 : hocbf_dense_hard(m, q, k, A, b, lb, ub, u, 0, 0);
     if (status == 2) {
         for (int j = 0; j < q; ++j) {  /* rows of unit normal; a zero row keeps its b */
@@ -379,7 +391,7 @@ __attribute__((unused)) static int hocbf_dense_qp(int m, int q, const double *k,
                 for (int j = 0; j < q; ++j) {
                     double an = 0.0;
                     for (int i = 0; i < m; ++i) an += An[j * m + i] * ue[i];
-                    bn[j] = fmin(bn[j], an);
+                    bn[j] = hocbf_fmin(bn[j], an);
                 }
                 if (hocbf_dense_hard(m, q, k, An, bn, lb, ub, u, warm ? V : 0, warm ? bs : 0) != 0)
                     for (int i = 0; i < m; ++i) u[i] = ue[i];
@@ -387,11 +399,11 @@ __attribute__((unused)) static int hocbf_dense_qp(int m, int q, const double *k,
         }
         if (status == 0) status = policy == HOCBF_QP_RAISE ? 2 : 1;
     }
-    for (int i = 0; i < m; ++i) u[i] = fmin(fmax(u[i], lb[i]), ub[i]);  /* the box to rounding */
+    for (int i = 0; i < m; ++i) u[i] = hocbf_fmin(hocbf_fmax(u[i], lb[i]), ub[i]);  /* the box to rounding */
     for (int j = 0; j < q; ++j) {
         double v = b_raw[j];
         for (int i = 0; i < m; ++i) v -= A_raw[j * m + i] * u[i];
-        viol[j] = status == 0 ? 0.0 : fmax(v, 0.0);
+        viol[j] = status == 0 ? 0.0 : hocbf_fmax(v, 0.0);
     }
     return status;
 }
