@@ -13,6 +13,8 @@ from .errors import ConfigError, HocbfError
 #: ``hocbf train-policy --steps``'s default: `hocbf.envs.train.DEFAULT_STEPS` (kept here, so that the help needs no
 #: gymnasium import; a test holds the two equal)
 TRAIN_STEPS = 100_000
+#: ``hocbf train-policy --starts``'s choices: `hocbf.envs.env.STARTS` (a test holds the two equal)
+TRAIN_STARTS = ("study", "workspace")
 #: the help's description (plain text, no markup)
 DESCRIPTION = ("Safety filters with learned high-order control barrier functions: run a study file, plot its "
                "figures, fit residuals to a robot log, list the plugins, or start a study for a new system.")
@@ -187,11 +189,17 @@ def _train_policy(args: argparse.Namespace) -> int:
     _import_now(args, args.study)
     from .envs.train import load_callback
 
+    from .envs import Reward
+
     steps = DEFAULT_STEPS if args.steps is None else args.steps
     callbacks = [load_callback(spec) for spec in args.callback]
+    weight = args.intervention_penalty
+    if not 0 <= weight < float("inf"):
+        raise ConfigError(f"--intervention-penalty must be a finite number >= 0, got {weight}")
+    reward = Reward(intervention=weight)
     report = train_policy(args.study, out=args.out, algo=args.algo, steps=steps, seed=args.seed,
                           shield=args.shield, cell=args.cell, progress=not args.no_progress, callbacks=callbacks,
-                          log=args.log, log_formats=args.log_format)
+                          log=args.log, log_formats=args.log_format, starts=args.starts, reward=reward)
     print(report.summary())
     reached, safe = goal_rate(args.study, report.path, report.algo, cell=args.cell)
     print(f"{report.path}: deterministic, unfiltered, from the study's evaluation starts: goal reached "
@@ -303,6 +311,12 @@ def parser() -> argparse.ArgumentParser:
     train.add_argument("--cell", help="train on this sweep cell's plant (default: the nominal model)")
     train.add_argument("--shield", action="store_true",
                        help="train inside SafetyFilterWrapper: the study's nominal filter shields exploration")
+    train.add_argument("--starts", choices=TRAIN_STARTS, default="study",
+                       help="where episodes start: study (the study's [sampler], default) or workspace (uniform over "
+                            "the [plot] window, any heading, outside every obstacle: a policy to be filtered then "
+                            "learns to recover from the states the filter pushes it into)")
+    train.add_argument("--intervention-penalty", type=float, default=0.0, metavar="W",
+                       help="with --shield: subtract W*|u_filtered - u_policy|^2 from each step's reward (default 0)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")
     train.add_argument("--log", metavar="DIR", help="SB3's training log into DIR (progress.csv; see --log-format)")
     train.add_argument("--log-format", nargs="+", default=["csv"], metavar="FORMAT",

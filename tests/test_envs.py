@@ -143,3 +143,81 @@ def test_wrapper_refuses_a_filter_of_another_system(envs):
         envs.SafetyFilterWrapper(gym.make(envs.UNICYCLE_ID), other)
     with pytest.raises(ConfigError, match="built on DoubleIntegrator"):
         envs.SafetyFilterWrapper(gym.vector.SyncVectorEnv([lambda: gym.make(envs.UNICYCLE_ID)]), other)
+
+
+def test_workspace_starts_cover_the_window_with_any_heading_outside_the_obstacle(envs):
+    env = envs.from_study("studies/experiment1.toml", starts="workspace")
+    x = np.array([env.reset(seed=i)[0] for i in range(1500)])
+    assert x.shape == (1500, 3) and np.array_equal(x[7], env.reset(seed=7)[0])  # seeded by reset
+    assert (np.abs(x[:, :2]) <= 3.0).all()  # [plot] xlim = ylim = [-3, 3]
+    cells, _, _ = np.histogram2d(x[:, 0], x[:, 1], bins=6, range=[[-3, 3], [-3, 3]])
+    assert (cells[[0, 0, 5, 5], [0, 5, 0, 5]] > 10).all()  # every corner of the window, not the study's box
+    assert (cells > 0).sum() >= 6 * 6 - 4  # all but the cells inside the obstacle of radius 1.5
+    assert (np.hypot(x[:, 0], x[:, 1]) >= 1.5).all()  # every start has h >= 0
+    heading, _ = np.histogram(x[:, 2], bins=8, range=(-np.pi, np.pi))
+    assert (heading > 100).all()  # any heading, not toward the goal
+    study = envs.from_study("studies/experiment1.toml")
+    assert (np.array([study.reset(seed=i)[0][:2] for i in range(50)]) <= -1.5).all()  # the default is unchanged
+    moving = envs.from_study("studies/experiment3.toml", starts="workspace")  # time-varying: h at t = 0
+    y = np.array([moving.reset(seed=i)[0] for i in range(300)])
+    assert y.shape == (300, 4) and (np.hypot(y[:, 0] + 2.0, y[:, 1]) >= 0.5).all() and (y[:, 3] == 0).all()
+
+
+def test_a_bad_starts_value_or_a_study_without_a_window_is_a_named_error(envs, tmp_path):
+    with pytest.raises(ConfigError, match=r"--starts must be one of \['study', 'workspace'\], got 'everywhere'"):
+        envs.from_study("studies/experiment1.toml", starts="everywhere")
+    text = open("studies/experiment1.toml").read()
+    no_plot = tmp_path / "noplot.toml"
+    no_plot.write_text(text.replace("xlim = [-3.0, 3.0]\n", ""))
+    with pytest.raises(ConfigError, match=r"--starts workspace draws positions from the \[plot\] window: give xlim"):
+        envs.from_study(no_plot, starts="workspace")
+    envs.from_study(no_plot)  # the study's own starts need no window
+    base = envs.from_study("studies/experiment1.toml")
+    sampler = envs.WorkspaceSampler(3, (-1.0, -1.0), (1.0, 1.0), (0, 1), 2, None, base.barriers)  # all obstacle
+    with pytest.raises(ConfigError, match="found no state with every h >= 0: widen"):
+        sampler(4, torch.Generator().manual_seed(0))
+    with pytest.raises(ConfigError, match="Reward.intervention must be >= 0"):
+        envs.Reward(intervention=-1.0)
+    with pytest.raises(ConfigError, match="Reward.goal_bonus must be a finite number"):
+        envs.Reward(goal_bonus=float("nan"))
+
+
+def test_intervention_penalty_is_in_the_reward_exactly_when_the_filter_intervenes(envs):
+    import gymnasium as gym
+
+    def make(weight):
+        env = gym.make(envs.UNICYCLE_ID, moving_obstacle=True, steps=200)
+        env.unwrapped.reward_spec = envs.Reward(intervention=weight)
+        return envs.SafetyFilterWrapper(env, _nominal_filter(env.unwrapped))
+
+    plain, penalised = make(0.0), make(2.5)
+    plain.reset(seed=4)
+    penalised.reset(seed=4)
+    rng = np.random.default_rng(2)
+    seen = set()
+    for _ in range(200):
+        action = rng.uniform(-1, 1, 1)
+        _, r0, *_, info0 = plain.step(action)
+        _, r1, term, trunc, info = penalised.step(action)
+        du = float(info["u_filtered"][0] - info["u_nominal"][0])
+        assert np.array_equal(info["u_filtered"], info0["u_filtered"])  # the penalty changes no dynamics
+        assert r1 == pytest.approx(r0 - 2.5 * du**2, rel=0, abs=1e-12)
+        assert info["intervention_penalty"] == pytest.approx(2.5 * du**2, rel=0, abs=1e-15)
+        assert (r1 != r0) == bool(info["intervened"]) and info0["intervention_penalty"] == 0.0
+        seen.add(bool(info["intervened"]))
+        if term or trunc:
+            break
+    assert seen == {True, False}  # both kinds of step were checked
+    make3 = lambda: make(2.5).env  # noqa: E731 - the bare envs, with the penalty in their reward_spec
+    batched = envs.SafetyFilterWrapper(gym.vector.SyncVectorEnv([make3 for _ in range(3)]),
+                                       _nominal_filter(make3().unwrapped))
+    bare = gym.vector.SyncVectorEnv([make3 for _ in range(3)])
+    batched.reset(seed=4)
+    bare.reset(seed=4)
+    for _ in range(60):
+        actions = rng.uniform(-1, 1, (3, 1))
+        _, r, _, _, info = batched.step(actions)
+        _, r_bare, *_ = bare.step(info["u_filtered"])
+        du = (info["u_filtered"] - info["u_nominal"])[:, 0]
+        assert np.allclose(r, r_bare - 2.5 * du**2, rtol=0, atol=1e-12)
+        assert np.array_equal(r != r_bare, info["intervened"])

@@ -21,13 +21,98 @@ from ..system import System
 
 @dataclass(frozen=True)
 class Reward:
-    """``r = progress·(d_t − d_{t+1}) − effort·‖u‖² + goal_bonus·[goal reached] − violation·[some h < 0]``,
-    ``d`` the distance from the position to the goal's center."""
+    """``r = progress·(d_t − d_{t+1}) − effort·‖u‖² + goal_bonus·[goal reached] − violation·[some h < 0]
+    − intervention·‖u_filtered − u_policy‖²``, ``d`` the distance from the position to the goal's center, ``u``
+    what the robot does; the last term is `SafetyFilterWrapper`'s (a bare env has no filter: it is 0 there)."""
 
     progress: float = 10.0
     effort: float = 0.01
     goal_bonus: float = 10.0
     violation: float = 0.0
+    intervention: float = 0.0
+
+    def __post_init__(self) -> None:
+        for name in ("progress", "effort", "goal_bonus", "violation", "intervention"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ConfigError(f"Reward.{name} must be a finite number, got {value!r}")
+        if self.intervention < 0:
+            raise ConfigError(f"Reward.intervention must be >= 0 (a penalty), got {self.intervention!r}")
+
+
+#: where an episode starts (`scene_env`'s ``starts``, ``hocbf train-policy --starts``): ``study``: the study's
+#: training sampler; ``workspace``: uniform over the ``[plot]`` window, any heading, outside every barrier
+STARTS = ("study", "workspace")
+
+
+def check_starts(starts: str) -> str:
+    """``starts`` if it is one of `STARTS`, else a `ConfigError` naming the allowed values."""
+    if starts not in STARTS:
+        raise ConfigError(f"--starts must be one of {list(STARTS)}, got {starts!r}")
+    return starts
+
+
+class WorkspaceSampler:
+    """Positions uniform in the window ``[low, high]`` ``(2,)``, the heading entry uniform in ``[-π, π)``, the other
+    entries ``fill`` ``(n,)``; a draw with some ``h(x, 0) < 0`` is drawn again (the env's episodes start at
+    ``t = 0``; the filter keeps the robot in the safe set, so those are the states it can lead to)."""
+
+    #: redraws of the unsafe rows before giving up (a window that is nearly all obstacle)
+    ROUNDS = 100
+
+    def __init__(self, state_dim: int, low: Sequence[float], high: Sequence[float], position: Sequence[int],
+                 heading_index: int | None, fill: Sequence[float] | None, barriers: Sequence[Barrier]) -> None:
+        self.state_dim = state_dim
+        self.low = torch.as_tensor(low, dtype=torch.float64)
+        self.high = torch.as_tensor(high, dtype=torch.float64)
+        self.position, self.heading_index = list(position), heading_index
+        self.fill = (torch.zeros(state_dim, dtype=torch.float64) if fill is None
+                     else torch.as_tensor(fill, dtype=torch.float64))
+        self.barriers = list(barriers)
+
+    def draw(self, n: int, generator: torch.Generator) -> Tensor:
+        """``(n, state_dim)`` from the window, safe or not."""
+        x = self.fill.expand(n, self.state_dim).clone()
+        u = torch.rand(n, len(self.position), generator=generator, dtype=torch.float64)
+        x[:, self.position] = self.low + (self.high - self.low) * u
+        if self.heading_index is not None:
+            x[:, self.heading_index] = (2 * torch.rand(n, generator=generator, dtype=torch.float64) - 1) * math.pi
+        return x
+
+    def unsafe(self, x: Tensor) -> Tensor:
+        """``(n,)``: some barrier's ``h(x, 0) < 0``."""
+        t = torch.zeros(x.shape[0], dtype=torch.float64)
+        bad = torch.zeros(x.shape[0], dtype=torch.bool)
+        for barrier in self.barriers:
+            bad |= barrier(x, t) < 0
+        return bad
+
+    def __call__(self, n: int, generator: torch.Generator) -> Tensor:
+        """``(n, state_dim)`` safe starts from ``generator``."""
+        x = self.draw(n, generator)
+        for _ in range(self.ROUNDS):
+            bad = self.unsafe(x)
+            if not bad.any():
+                return x
+            x[bad] = self.draw(int(bad.sum()), generator)
+        raise ConfigError(f"--starts workspace: {self.ROUNDS} draws from the window {self.low.tolist()} .. "
+                          f"{self.high.tolist()} found no state with every h >= 0: widen [plot] xlim / ylim")
+
+
+def workspace_sampler(config, scene) -> WorkspaceSampler:
+    """The `WorkspaceSampler` of a study: its ``[plot]`` ``xlim`` × ``ylim`` over the ``[sampler]``'s two position
+    entries, its heading entry (if it has a heading), its ``fill``, the scene's barriers."""
+    spec, plot = config.sampler, config.plot
+    where = f"{config.source}: --starts workspace"
+    if plot.xlim is None or plot.ylim is None:
+        raise ConfigError(f"{where} draws positions from the [plot] window: give xlim = [x_min, x_max] and "
+                          "ylim = [y_min, y_max] in [plot]")
+    if spec.kind != "box" or len(spec.positions) != 2:
+        raise ConfigError(f"{where} needs a [sampler] of kind = \"box\" with 2 position entries (low, high of "
+                          f"length 2) to know which state entries x, y are; got kind = {spec.kind!r}")
+    heading = spec.heading_index if spec.heading is not None else None
+    return WorkspaceSampler(scene.nominal.state_dim, (plot.xlim[0], plot.ylim[0]), (plot.xlim[1], plot.ylim[1]),
+                            spec.positions, heading, spec.fill, scene.barriers)
 
 
 def time_varying(barriers: Sequence[Barrier], state_dim: int, seed: int = 0) -> bool:
@@ -140,13 +225,16 @@ def study_scene(path: str | Path, cell: str | None = None, quick: bool = False, 
 
 
 def from_study(path: str | Path, cell: str | None = None, quick: bool = False, reward: Reward | None = None,
-               imports: Sequence[str] = ()) -> HocbfEnv:
+               imports: Sequence[str] = (), starts: str = "study") -> HocbfEnv:
     """The env of a study file: ``cell`` (a sweep cell's name) picks its plant (the real model) and barriers;
-    ``None``: the nominal model and the first cell's barriers. Training starts, ``dt``, ``steps`` and the goal."""
-    return scene_env(*study_scene(path, cell, quick, imports), reward)
+    ``None``: the nominal model and the first cell's barriers. ``starts`` (`STARTS`), ``dt``, ``steps`` and the
+    goal."""
+    return scene_env(*study_scene(path, cell, quick, imports), reward, starts)
 
 
-def scene_env(config, scene, system: System, reward: Reward | None = None) -> HocbfEnv:
-    """The env of ``study_scene``'s triple: ``system``, the scene's barriers, goal and training starts."""
-    return HocbfEnv(system, scene.barriers, scene.goal, scene.train_sampler, config.integration.dt,
-                    config.integration.steps, reward)
+def scene_env(config, scene, system: System, reward: Reward | None = None, starts: str = "study") -> HocbfEnv:
+    """The env of ``study_scene``'s triple: ``system``, the scene's barriers and goal; episodes start from the
+    study's training sampler (``starts = "study"``) or over the workspace (``"workspace"``: `workspace_sampler`)."""
+    sampler = scene.train_sampler if check_starts(starts) == "study" else workspace_sampler(config, scene)
+    return HocbfEnv(system, scene.barriers, scene.goal, sampler, config.integration.dt, config.integration.steps,
+                    reward)

@@ -12,7 +12,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..output_path import writable_file
-from .env import HocbfEnv, Reward, scene_env, study_scene
+from .env import HocbfEnv, Reward, check_starts, scene_env, study_scene
 from .wrapper import SafetyFilterWrapper
 
 #: ``hocbf train-policy``'s default budget (environment steps) and network
@@ -29,6 +29,7 @@ class TrainReport:
     algo: str
     steps: int
     shielded: bool
+    starts: str = "study"
     violations: int = 0
     interventions: int = 0
     returns: list[float] = field(default_factory=list)
@@ -41,7 +42,7 @@ class TrainReport:
 
     def summary(self) -> str:
         reached = np.mean(self.reached[-10:]) if self.reached else float("nan")
-        return (f"{self.algo} {self.steps} steps{' (shielded)' if self.shielded else ''}: "
+        return (f"{self.algo} {self.steps} steps{' (shielded)' if self.shielded else ''}, {self.starts} starts: "
                 f"{len(self.returns)} episodes, final return {self.final_return():.2f} (last 10), "
                 f"goal reached {reached:.0%} (last 10), {self.violations} steps with h < 0, "
                 f"{self.interventions} filter interventions, {self.cpu_s:.0f} s CPU -> {self.path}")
@@ -137,13 +138,29 @@ def load_callback(spec: str) -> Any:
     return callback
 
 
+def check_reward(reward: Reward | None, shield: bool) -> Reward:
+    """``reward`` (default `Reward()`), refused where it penalises interventions of a filter that is not there."""
+    reward = Reward() if reward is None else reward
+    if not isinstance(reward, Reward):
+        raise ConfigError(f"reward must be a hocbf.envs.Reward, got {type(reward).__name__}")
+    if reward.intervention and not shield:
+        raise ConfigError(f"--intervention-penalty {reward.intervention:g} needs --shield: without the filter "
+                          "nothing intervenes")
+    return reward
+
+
 def train_policy(study: str | Path, out: str | Path = "policy.zip", algo: str = "TRPO", steps: int = DEFAULT_STEPS,
                  seed: int = 0, shield: bool = False, cell: str | None = None, reward: Reward | None = None,
                  progress: bool = True, quick: bool = False, callbacks: Sequence[Any] = (),
-                 log: str | Path | None = None, log_formats: Sequence[str] = ("csv",)) -> TrainReport:
-    """Train on ``from_study(study, cell)`` (inside `SafetyFilterWrapper` of the study's nominal filter when
-    ``shield``), save the model to `policy_path` ``(out)`` (the report's ``path``); seeded: the same arguments
-    give the same policy (one thread).
+                 log: str | Path | None = None, log_formats: Sequence[str] = ("csv",),
+                 starts: str = "study") -> TrainReport:
+    """Train on ``from_study(study, cell, starts=starts)`` (inside `SafetyFilterWrapper` of the study's nominal
+    filter when ``shield``; ``reward.intervention`` then penalises its changes of the action), save the model to
+    `policy_path` ``(out)`` (the report's ``path``); seeded: the same arguments give the same policy (one thread).
+
+    ``starts`` (`hocbf.envs.env.STARTS`): ``"study"``, the study's training sampler; ``"workspace"``, uniform over the ``[plot]``
+    window with any heading and every ``h >= 0`` (a policy to be filtered then sees the states the filter leads
+    it to).
 
     ``callbacks``: SB3 callbacks (``BaseCallback``) run beside the report's recorder; ``log``: a folder for SB3's
     logger in ``log_formats`` (any of `LOG_FORMATS`: ``csv`` writes ``progress.csv``, ``tensorboard`` event
@@ -154,8 +171,10 @@ def train_policy(study: str | Path, out: str | Path = "policy.zip", algo: str = 
     if steps < 1:
         raise ConfigError(f"--steps must be >= 1, got {steps}")
     cls = algorithm(algo)
+    check_starts(starts)
+    reward = check_reward(reward, shield)
     out = policy_path(out)
-    report = TrainReport(out, algo.upper(), steps, shield)
+    report = TrainReport(out, algo.upper(), steps, shield, starts)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # reproducible (and fair on a shared machine)
     start = time.process_time()
@@ -164,7 +183,7 @@ def train_policy(study: str | Path, out: str | Path = "policy.zip", algo: str = 
 
         def make() -> HocbfEnv:
             config, scene, system = study_scene(study, cell, quick)
-            env = scene_env(config, scene, system, reward)
+            env = scene_env(config, scene, system, reward, starts)
             if not shield:
                 return env
             # the shield is the study's nominal filter (what a designer has); the policy's action is its k

@@ -71,11 +71,20 @@ def as_actions(actions, B: int, m: int, where: str) -> np.ndarray:
     return arr.reshape(B, m)
 
 
+def intervention_penalty(weight: float, info: dict[str, np.ndarray]) -> np.ndarray | float:
+    """``weight·‖u_filtered − u_nominal‖²`` of a filter step's ``info`` (``(B,)`` for ``(B, m)`` entries, a float
+    for ``(m,)``): `Reward.intervention`'s term, 0 where the filter let the policy's action through."""
+    du = np.asarray(info["u_filtered"], dtype=np.float64) - np.asarray(info["u_nominal"], dtype=np.float64)
+    cost = weight * (du * du).sum(axis=-1)
+    return float(cost) if np.ndim(cost) == 0 else cost
+
+
 class SafetyFilterWrapper(gym.ActionWrapper):
     """Filters each action of a `HocbfEnv`; ``info`` gains ``u_nominal``, ``u_filtered`` ``(m,)``,
     ``qp_status``, ``intervened`` and ``nonfinite_action``; ``interventions`` counts the filtered steps that
     changed ``u``. Given a gymnasium vector env it returns a `VectorSafetyFilterWrapper` (one batched filter
-    call per step).
+    call per step). The reward is the env's for the filtered ``u`` minus `Reward.intervention` ``·‖u_filtered −
+    u_nominal‖²`` (the env's ``reward_spec``; ``info["intervention_penalty"]``).
 
     A non-finite action (a NaN/inf entry, e.g. a diverged policy) is never passed to the filter, which would
     raise `NonFiniteError`: the safe action replaces it, the filter's answer to the nominal input at the centre
@@ -105,12 +114,15 @@ class SafetyFilterWrapper(gym.ActionWrapper):
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(self.action(action))
-        return obs, reward, terminated, truncated, {**info, **self._info}
+        penalty = intervention_penalty(self.base.reward_spec.intervention, self._info)
+        self._info["intervention_penalty"] = penalty
+        return obs, reward - penalty, terminated, truncated, {**info, **self._info}
 
 
 class VectorSafetyFilterWrapper(VectorActionWrapper):
     """`SafetyFilterWrapper` of a gymnasium vector env of `HocbfEnv`: one ``filter`` call on the ``(N, n)``
-    states per step; ``infos`` gains the same keys as arrays ``(N, ...)``."""
+    states per step; ``infos`` gains the same keys as arrays ``(N, ...)``; ``rewards`` less each sub-env's
+    intervention penalty ``(N,)``."""
 
     def __init__(self, env: VectorEnv, safety_filter: SafetyFilter) -> None:
         super().__init__(env)
@@ -133,6 +145,10 @@ class VectorSafetyFilterWrapper(VectorActionWrapper):
 
     def step(self, actions):
         obs, rewards, terminated, truncated, infos = self.env.step(self.actions(actions))
+        weights = np.asarray([spec.intervention for spec in self.env.get_attr("reward_spec")], dtype=np.float64)
+        penalty = intervention_penalty(1.0, self._info) * weights
+        self._info["intervention_penalty"] = penalty
+        rewards = rewards - penalty
         mask = np.ones(self.num_envs, dtype=bool)
         for key, value in self._info.items():
             infos[key], infos[f"_{key}"] = value, mask
