@@ -151,9 +151,29 @@ def load_model(path: str | Path, algo: str):
                           f"{type(exc).__name__}: {exc}") from exc
 
 
+def time_scale(file: Path) -> float:
+    """The ``time_scale`` the policy in ``file`` was trained with (it observed ``t / time_scale``): from the zip's
+    ``OBSERVATION_ENTRY``, or 1 (the raw ``t``) for a zip made elsewhere."""
+    from hocbf.envs.train import OBSERVATION_ENTRY
+
+    try:
+        with zipfile.ZipFile(file) as archive:
+            if OBSERVATION_ENTRY not in archive.namelist():
+                return 1.0
+            scale = json.loads(archive.read(OBSERVATION_ENTRY).decode()).get("time_scale", 1.0)
+    except (ValueError, UnicodeDecodeError, AttributeError) as exc:
+        raise ConfigError(f"controller 'policy': {str(file)!r}: its {OBSERVATION_ENTRY} is not a JSON object "
+                          f"({exc})") from None
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0 < scale < float("inf"):
+        raise ConfigError(f"controller 'policy': {str(file)!r}: {OBSERVATION_ENTRY} gives time_scale = {scale!r}, "
+                          "not a finite number > 0")
+    return float(scale)
+
+
 class PolicyController(Controller):
-    """``k(x, t) = π(x)`` or ``π([x, t])`` (when the policy observes ``n + 1`` entries), the policy's
-    deterministic action for a batch, in its action box.
+    """``k(x, t) = π(x)`` or ``π([x, t / time_scale])`` (when the policy observes ``n + 1`` entries; the scale
+    `hocbf train-policy` wrote into the zip, 1 for a zip made elsewhere), the policy's deterministic action for a
+    batch, in its action box.
 
     The zip is loaded without running its pickles (`load_model`); weights alone are read, and a file that needs
     a pickled object is refused. Load a policy from someone else only this way, never with SB3's ``ALGO.load``.
@@ -172,12 +192,13 @@ class PolicyController(Controller):
             raise ConfigError(f"controller 'policy': {self.path!r} acts with shape {act_shape}, system "
                               f"{system.name} takes {m} control(s): shape ({m},)")
         self.with_time = obs_shape[0] == n + 1
+        self.time_scale = time_scale(Path(path))
         self.low = torch.as_tensor(np.asarray(act.low, dtype=np.float64))
         self.high = torch.as_tensor(np.asarray(act.high, dtype=np.float64))
 
     def observation(self, x: Tensor, t: Tensor) -> Tensor:
-        """What the policy observes: ``(B, n)`` or ``(B, n + 1)``."""
-        return torch.cat([x, t.to(x).reshape(-1, 1)], 1) if self.with_time else x
+        """What the policy observes: ``(B, n)`` or ``(B, n + 1)``, the last entry ``t / time_scale``."""
+        return torch.cat([x, t.to(x).reshape(-1, 1) / self.time_scale], 1) if self.with_time else x
 
     @torch.no_grad()
     def __call__(self, x: Tensor, t: Tensor) -> Tensor:

@@ -67,6 +67,21 @@ def test_step_reward_info_terminated_and_truncated(envs):
     assert flags == [(False, False)] * 4 + [(False, True)]
 
 
+def test_time_is_observed_over_the_horizon(envs):
+    moving = envs.from_study("studies/experiment3.toml")  # dt = 0.2, steps = 1000: t / 200 in [0, 1]
+    assert moving.with_time and moving.time_scale == pytest.approx(200.0)
+    obs, _ = moving.reset(seed=0)
+    for _ in range(25):
+        obs, *_ = moving.step(np.array([0.0]))
+    assert obs[3] == pytest.approx(25 * 0.2 / 200.0, rel=1e-12) and moving.time == pytest.approx(5.0)
+    own = envs.HocbfEnv(moving.system, moving.barriers, moving.goal, moving.sampler, 0.2, 1000, time_scale=5.0)
+    own.reset(seed=0)
+    assert own.step(np.array([0.0]))[0][3] == pytest.approx(0.2 / 5.0)
+    for bad in (0.0, -1.0, float("inf"), True):
+        with pytest.raises(ConfigError, match="time_scale must be a finite number > 0"):
+            envs.HocbfEnv(moving.system, moving.barriers, moving.goal, moving.sampler, 0.2, 10, time_scale=bad)
+
+
 def test_violation_reported_in_info(envs):
     from hocbf.study.sampler import ListSampler
 

@@ -90,6 +90,38 @@ def test_policy_plugin_bad_files_and_spaces(smoke, tmp_path):
         PolicyController(uni, str(smoke.path), algo="nope")
 
 
+def test_a_time_observing_policy_gets_the_time_it_was_trained_on(rl, tmp_path):
+    import json
+
+    from hocbf_plugins.policy_controller import PolicyController
+    from sb3_contrib import TRPO
+
+    report = rl.train_policy("studies/experiment3.toml", out=tmp_path / "m.zip", steps=64, seed=0, progress=False)
+    with zipfile.ZipFile(report.path) as archive:
+        entry = json.loads(archive.read(rl.OBSERVATION_ENTRY))
+    assert entry == {"with_time": True, "time_scale": pytest.approx(200.0)}  # dt·steps of experiment 3
+    controller = PolicyController(hocbf.make_system("unicycle"), str(report.path))
+    assert controller.with_time and controller.time_scale == pytest.approx(200.0)
+    x = 3 * torch.rand(32, 3, generator=torch.Generator().manual_seed(1), dtype=torch.float64) - 1.5
+    t = torch.linspace(0.0, 200.0, 32, dtype=torch.float64)
+    expected, _ = TRPO.load(report.path).predict(np.c_[x.numpy(), t.numpy() / 200.0], deterministic=True)
+    raw, _ = TRPO.load(report.path).predict(np.c_[x.numpy(), t.numpy()], deterministic=True)
+    u = controller(x, t).numpy()
+    assert np.allclose(u, np.clip(expected, -1, 1), rtol=0, atol=1e-6) and not np.allclose(u, np.clip(raw, -1, 1))
+    bad = tmp_path / "bad.zip"
+    bad.write_bytes(report.path.read_bytes())
+    with zipfile.ZipFile(bad, "a") as archive:
+        archive.writestr(rl.OBSERVATION_ENTRY + "x", "")  # another name: ignored
+    assert PolicyController(hocbf.make_system("unicycle"), str(bad)).time_scale == pytest.approx(200.0)
+    for text, match in (("[1, 2]", "is not a JSON object"), ('{"time_scale": -3}', "time_scale = -3, not a finite")):
+        other = tmp_path / f"other{len(text)}.zip"
+        with zipfile.ZipFile(report.path) as src, zipfile.ZipFile(other, "w") as dst:
+            for name in src.namelist():
+                dst.writestr(name, text if name == rl.OBSERVATION_ENTRY else src.read(name))
+        with pytest.raises(ConfigError, match=match):
+            PolicyController(hocbf.make_system("unicycle"), str(other))
+
+
 def test_shipped_policy_reaches_the_goal_from_the_paper_starts(rl):
     reached, _ = rl.goal_rate("studies/experiment1.toml", SHIPPED)
     assert reached >= 0.9

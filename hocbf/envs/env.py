@@ -124,7 +124,9 @@ def time_varying(barriers: Sequence[Barrier], state_dim: int, seed: int = 0) -> 
 
 
 class HocbfEnv(gym.Env):
-    """Observation: the state ``(n,)`` (and ``t`` where a barrier is time-varying); action: the control ``(m,)``
+    """Observation: the state ``(n,)`` (and ``t / time_scale`` where a barrier is time-varying: ``time_scale``,
+    by default the episode's horizon ``dt·steps``, keeps that entry in ``[0, 1]`` as a network wants it, where a
+    raw ``t`` of 0-200 would saturate it); action: the control ``(m,)``
     in the system's box (an action outside it is clipped to it, ``info["action_clipped"]``; a None or NaN action
     is an error); RK4 steps of ``dt > 0``; ``terminated`` in the goal, ``truncated`` after ``steps >= 1``;
     ``info``: ``h`` ``(q,)`` the barrier values and ``violation`` (some ``h < 0``)."""
@@ -132,7 +134,7 @@ class HocbfEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, system: System, barriers: Sequence[Barrier], goal: BoxGoal | None, sampler,
-                 dt: float, steps: int, reward: Reward | None = None) -> None:
+                 dt: float, steps: int, reward: Reward | None = None, time_scale: float | None = None) -> None:
         if sampler.state_dim != system.state_dim:
             raise ConfigError(f"HocbfEnv: the sampler draws {sampler.state_dim} states, system {system.name} has "
                               f"{system.state_dim}")
@@ -143,6 +145,12 @@ class HocbfEnv(gym.Env):
         self.system, self.barriers, self.goal, self.sampler = system, list(barriers), goal, sampler
         self.dt, self.steps, self.reward_spec = float(dt), int(steps), reward or Reward()
         self.with_time = time_varying(self.barriers, system.state_dim)
+        self.time_scale = float(dt) * int(steps) if time_scale is None else time_scale
+        if isinstance(self.time_scale, bool) or not isinstance(self.time_scale, (int, float)) or not (
+                0 < float(self.time_scale) < math.inf):
+            raise ConfigError(f"HocbfEnv: time_scale must be a finite number > 0 (the time observed is t / "
+                              f"time_scale), got {time_scale!r}")
+        self.time_scale = float(self.time_scale)
         n, m = system.state_dim, system.control_dim
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (n + int(self.with_time),), np.float64)
         box = system.control_bounds
@@ -159,7 +167,7 @@ class HocbfEnv(gym.Env):
 
     def _obs(self) -> np.ndarray:
         x = self.state[0].numpy()
-        return np.append(x, self.time) if self.with_time else x.copy()
+        return np.append(x, self.time / self.time_scale) if self.with_time else x.copy()
 
     def _distance(self, x: Tensor) -> float:
         if self.goal is None:

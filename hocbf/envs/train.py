@@ -205,10 +205,25 @@ def train_policy(study: str | Path, out: str | Path = "policy.zip", algo: str = 
         report.steps = int(model.num_timesteps)
         out.parent.mkdir(parents=True, exist_ok=True)
         model.save(out)
+        write_observation(out, venv.envs[0].unwrapped)
     finally:
         torch.set_num_threads(threads)
     report.cpu_s = time.process_time() - start
     return report
+
+
+#: the entry of a policy zip that says how its observation was made (SB3 reads only its own entries)
+OBSERVATION_ENTRY = "hocbf-observation.json"
+
+
+def write_observation(path: Path, env: HocbfEnv) -> None:
+    """Add `OBSERVATION_ENTRY` to the saved zip: whether the policy observes time and its ``time_scale``, so the
+    ``policy`` controller feeds it ``t / time_scale`` as in training."""
+    import json
+    import zipfile
+
+    with zipfile.ZipFile(path, "a") as archive:
+        archive.writestr(OBSERVATION_ENTRY, json.dumps({"with_time": env.with_time, "time_scale": env.time_scale}))
 
 
 def goal_rate(study: str | Path, path: str | Path, algo: str = "TRPO", cell: str | None = None,
