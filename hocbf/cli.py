@@ -15,6 +15,8 @@ from .errors import ConfigError, HocbfError
 TRAIN_STEPS = 100_000
 #: ``hocbf train-policy --starts``'s choices: `hocbf.envs.env.STARTS` (a test holds the two equal)
 TRAIN_STARTS = ("study", "workspace")
+#: ``--workspace-margin``'s default: `hocbf.envs.env.WORKSPACE_MARGIN` (the same test)
+WORKSPACE_MARGIN = 0.5
 #: the help's description (plain text, no markup)
 DESCRIPTION = ("Safety filters with learned high-order control barrier functions: run a study file, plot its "
                "figures, fit residuals to a robot log, list the plugins, or start a study for a new system.")
@@ -199,7 +201,8 @@ def _train_policy(args: argparse.Namespace) -> int:
     reward = Reward(intervention=weight)
     report = train_policy(args.study, out=args.out, algo=args.algo, steps=steps, seed=args.seed,
                           shield=args.shield, cell=args.cell, progress=not args.no_progress, callbacks=callbacks,
-                          log=args.log, log_formats=args.log_format, starts=args.starts, reward=reward)
+                          log=args.log, log_formats=args.log_format, starts=args.starts, reward=reward,
+                          workspace_margin=args.workspace_margin)
     print(report.summary())
     reached, safe = goal_rate(args.study, report.path, report.algo, cell=args.cell)
     print(f"{report.path}: deterministic, unfiltered, from the study's evaluation starts: goal reached "
@@ -315,6 +318,9 @@ def parser() -> argparse.ArgumentParser:
                        help="where episodes start: study (the study's [sampler], default) or workspace (uniform over "
                             "the [plot] window, any heading, outside every obstacle: a policy to be filtered then "
                             "learns to recover from the states the filter pushes it into)")
+    train.add_argument("--workspace-margin", type=float, default=WORKSPACE_MARGIN, metavar="F",
+                       help="with --starts workspace: grow the [plot] window by F of its width and height on every "
+                            f"side (default {WORKSPACE_MARGIN}: a filter can push the robot out of the window)")
     train.add_argument("--intervention-penalty", type=float, default=0.0, metavar="W",
                        help="with --shield: subtract W*|u_filtered - u_policy|^2 from each step's reward (default 0)")
     train.add_argument("--no-progress", action="store_true", help="no progress bar")

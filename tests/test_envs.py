@@ -161,13 +161,19 @@ def test_wrapper_refuses_a_filter_of_another_system(envs):
 
 
 def test_workspace_starts_cover_the_window_with_any_heading_outside_the_obstacle(envs):
-    env = envs.from_study("studies/experiment1.toml", starts="workspace")
+    env = envs.from_study("studies/experiment1.toml", starts="workspace", margin=0.0)
     x = np.array([env.reset(seed=i)[0] for i in range(1500)])
     assert x.shape == (1500, 3) and np.array_equal(x[7], env.reset(seed=7)[0])  # seeded by reset
     assert (np.abs(x[:, :2]) <= 3.0).all()  # [plot] xlim = ylim = [-3, 3]
     cells, _, _ = np.histogram2d(x[:, 0], x[:, 1], bins=6, range=[[-3, 3], [-3, 3]])
     assert (cells[[0, 0, 5, 5], [0, 5, 0, 5]] > 10).all()  # every corner of the window, not the study's box
     assert (cells > 0).sum() >= 6 * 6 - 4  # all but the cells inside the obstacle of radius 1.5
+    wide = envs.from_study("studies/experiment1.toml", starts="workspace")  # the default margin: half a width
+    assert envs.WORKSPACE_MARGIN == 0.5
+    w = np.array([wide.reset(seed=i)[0][:2] for i in range(1500)])
+    assert (np.abs(w) <= 6.0).all() and (np.abs(w) > 5.0).any(1).sum() > 100  # [-6, 6]²: past the window too
+    inside = (np.abs(w) <= 3.0).all(1).mean()
+    assert 0.15 < inside < 0.3  # the window's share of the area, less its obstacle: (36 - 7.07) / 144 = 0.2
     assert (np.hypot(x[:, 0], x[:, 1]) >= 1.5).all()  # every start has h >= 0
     heading, _ = np.histogram(x[:, 2], bins=8, range=(-np.pi, np.pi))
     assert (heading > 100).all()  # any heading, not toward the goal
@@ -191,6 +197,9 @@ def test_a_bad_starts_value_or_a_study_without_a_window_is_a_named_error(envs, t
     sampler = envs.WorkspaceSampler(3, (-1.0, -1.0), (1.0, 1.0), (0, 1), 2, None, base.barriers)  # all obstacle
     with pytest.raises(ConfigError, match="found no state with every h >= 0: widen"):
         sampler(4, torch.Generator().manual_seed(0))
+    for bad in (-0.1, float("nan"), True):
+        with pytest.raises(ConfigError, match="--workspace-margin must be a finite number >= 0"):
+            envs.from_study("studies/experiment1.toml", starts="workspace", margin=bad)
     with pytest.raises(ConfigError, match="Reward.intervention must be >= 0"):
         envs.Reward(intervention=-1.0)
     with pytest.raises(ConfigError, match="Reward.goal_bonus must be a finite number"):

@@ -69,11 +69,12 @@ class FirstObs(BaseCallback):
 
 
 def test_starts_and_intervention_penalty_reach_the_training_env(tmp_path):
-    from hocbf.cli import TRAIN_STARTS
+    from hocbf.cli import TRAIN_STARTS, WORKSPACE_MARGIN
     from hocbf.envs import Reward, from_study
     from hocbf.envs.env import STARTS
+    from hocbf.envs.env import WORKSPACE_MARGIN as ENV_MARGIN
 
-    assert TRAIN_STARTS == STARTS
+    assert TRAIN_STARTS == STARTS and WORKSPACE_MARGIN == ENV_MARGIN
     seen = FirstObs()
     report = rl.train_policy("studies/experiment1.toml", out=tmp_path / "w.zip", steps=64, seed=3, progress=False,
                              starts="workspace", shield=True, reward=Reward(intervention=4.0), callbacks=[seen])
@@ -84,6 +85,14 @@ def test_starts_and_intervention_penalty_reach_the_training_env(tmp_path):
     rl.train_policy("studies/experiment1.toml", out=tmp_path / "s.zip", steps=64, seed=3, progress=False,
                     callbacks=[default])
     assert np.array_equal(default.first[0], from_study("studies/experiment1.toml").reset(seed=3)[0])
+    narrow = FirstObs()
+    rl.train_policy("studies/experiment1.toml", out=tmp_path / "n.zip", steps=64, seed=3, progress=False,
+                    starts="workspace", workspace_margin=0.0, callbacks=[narrow])
+    expected, _ = from_study("studies/experiment1.toml", starts="workspace", margin=0.0).reset(seed=3)
+    assert np.array_equal(narrow.first[0], expected) and not np.array_equal(narrow.first[0], seen.first[0])
+    with pytest.raises(Exception, match="--workspace-margin must be a finite number >= 0, got -1"):
+        rl.train_policy("studies/experiment1.toml", out=tmp_path / "x.zip", steps=8, starts="workspace",
+                        workspace_margin=-1)
     with pytest.raises(Exception, match=r"--starts must be one of \['study', 'workspace'\], got 'all'"):
         rl.train_policy("studies/experiment1.toml", out=tmp_path / "x.zip", steps=8, starts="all")
     with pytest.raises(Exception, match="--intervention-penalty 4 needs --shield"):
@@ -106,8 +115,8 @@ def test_the_penalty_is_what_the_shielded_learner_is_paid(tmp_path):
     for weight in (0.0, 3.0):
         paid = Paid()
         rl.train_policy("studies/experiment1.toml", out=tmp_path / f"p{weight}.zip", steps=64, seed=7,
-                        progress=False, starts="workspace", shield=True, reward=Reward(intervention=weight),
-                        callbacks=[paid])
+                        progress=False, starts="workspace", workspace_margin=0.0, shield=True,
+                        reward=Reward(intervention=weight), callbacks=[paid])  # seed 7: the filter acts
         runs[weight] = np.array(paid.rows)
     free, penalised = runs[0.0], runs[3.0]
     assert (free[:, 1] == 0).all() and free[:, 2].any()  # the filter acted, no one paid for it
@@ -124,6 +133,9 @@ def test_cli_train_policy_starts_and_penalty_options(tmp_path, capsys):
                  "--starts", "workspace", "--shield", "--intervention-penalty", "2"])
     assert code == 0 and out.is_file()
     assert "(shielded), workspace starts" in capsys.readouterr().out
+    code = main(["train-policy", "studies/experiment1.toml", "--steps", "8", "--out", str(tmp_path / "m.zip"),
+                 "--no-progress", "--starts", "workspace", "--workspace-margin", "-2"])
+    assert code == 2 and "--workspace-margin must be a finite number >= 0, got -2" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["train-policy", "studies/experiment1.toml", "--starts", "anywhere"])
     assert "--starts: invalid choice: 'anywhere' (choose from 'study', 'workspace')" in capsys.readouterr().err

@@ -99,10 +99,20 @@ class WorkspaceSampler:
                           f"{self.high.tolist()} found no state with every h >= 0: widen [plot] xlim / ylim")
 
 
-def workspace_sampler(config, scene) -> WorkspaceSampler:
-    """The `WorkspaceSampler` of a study: its ``[plot]`` ``xlim`` × ``ylim`` over the ``[sampler]``'s two position
-    entries, its heading entry (if it has a heading), its ``fill``, the scene's barriers."""
+#: how far `workspace_sampler` reaches past the ``[plot]`` window, in window widths on each side: a filter can push a
+#: robot out of the drawn window (experiment 3's moving obstacle drags it to x = 4-6), and a policy that never
+#: started there does not come back
+WORKSPACE_MARGIN = 0.5
+
+
+def workspace_sampler(config, scene, margin: float = WORKSPACE_MARGIN) -> WorkspaceSampler:
+    """The `WorkspaceSampler` of a study: its ``[plot]`` ``xlim`` × ``ylim``, grown by ``margin`` × its width and
+    height on every side, over the ``[sampler]``'s two position entries; its heading entry (if it has a heading),
+    its ``fill``, the scene's barriers."""
     spec, plot = config.sampler, config.plot
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0 <= margin < math.inf:
+        raise ConfigError(f"--workspace-margin must be a finite number >= 0, got {margin!r} (window widths added "
+                          "on each side of the [plot] window)")
     where = f"{config.source}: --starts workspace"
     if plot.xlim is None or plot.ylim is None:
         raise ConfigError(f"{where} draws positions from the [plot] window: give xlim = [x_min, x_max] and "
@@ -111,8 +121,11 @@ def workspace_sampler(config, scene) -> WorkspaceSampler:
         raise ConfigError(f"{where} needs a [sampler] of kind = \"box\" with 2 position entries (low, high of "
                           f"length 2) to know which state entries x, y are; got kind = {spec.kind!r}")
     heading = spec.heading_index if spec.heading is not None else None
-    return WorkspaceSampler(scene.nominal.state_dim, (plot.xlim[0], plot.ylim[0]), (plot.xlim[1], plot.ylim[1]),
-                            spec.positions, heading, spec.fill, scene.barriers)
+    low = torch.tensor([plot.xlim[0], plot.ylim[0]], dtype=torch.float64)
+    high = torch.tensor([plot.xlim[1], plot.ylim[1]], dtype=torch.float64)
+    width = high - low
+    return WorkspaceSampler(scene.nominal.state_dim, low - margin * width, high + margin * width, spec.positions,
+                            heading, spec.fill, scene.barriers)
 
 
 def time_varying(barriers: Sequence[Barrier], state_dim: int, seed: int = 0) -> bool:
@@ -233,16 +246,18 @@ def study_scene(path: str | Path, cell: str | None = None, quick: bool = False, 
 
 
 def from_study(path: str | Path, cell: str | None = None, quick: bool = False, reward: Reward | None = None,
-               imports: Sequence[str] = (), starts: str = "study") -> HocbfEnv:
+               imports: Sequence[str] = (), starts: str = "study", margin: float = WORKSPACE_MARGIN) -> HocbfEnv:
     """The env of a study file: ``cell`` (a sweep cell's name) picks its plant (the real model) and barriers;
-    ``None``: the nominal model and the first cell's barriers. ``starts`` (`STARTS`), ``dt``, ``steps`` and the
-    goal."""
-    return scene_env(*study_scene(path, cell, quick, imports), reward, starts)
+    ``None``: the nominal model and the first cell's barriers. ``starts`` (`STARTS`; ``margin`` for
+    ``"workspace"``), ``dt``, ``steps`` and the goal."""
+    return scene_env(*study_scene(path, cell, quick, imports), reward, starts, margin)
 
 
-def scene_env(config, scene, system: System, reward: Reward | None = None, starts: str = "study") -> HocbfEnv:
+def scene_env(config, scene, system: System, reward: Reward | None = None, starts: str = "study",
+              margin: float = WORKSPACE_MARGIN) -> HocbfEnv:
     """The env of ``study_scene``'s triple: ``system``, the scene's barriers and goal; episodes start from the
-    study's training sampler (``starts = "study"``) or over the workspace (``"workspace"``: `workspace_sampler`)."""
-    sampler = scene.train_sampler if check_starts(starts) == "study" else workspace_sampler(config, scene)
+    study's training sampler (``starts = "study"``) or over the workspace (``"workspace"``: `workspace_sampler`
+    with ``margin``)."""
+    sampler = scene.train_sampler if check_starts(starts) == "study" else workspace_sampler(config, scene, margin)
     return HocbfEnv(system, scene.barriers, scene.goal, sampler, config.integration.dt, config.integration.steps,
                     reward)

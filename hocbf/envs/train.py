@@ -12,7 +12,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..output_path import writable_file
-from .env import HocbfEnv, Reward, check_starts, scene_env, study_scene
+from .env import WORKSPACE_MARGIN, HocbfEnv, Reward, check_starts, scene_env, study_scene, workspace_sampler
 from .wrapper import SafetyFilterWrapper
 
 #: ``hocbf train-policy``'s default budget (environment steps) and network
@@ -153,14 +153,14 @@ def train_policy(study: str | Path, out: str | Path = "policy.zip", algo: str = 
                  seed: int = 0, shield: bool = False, cell: str | None = None, reward: Reward | None = None,
                  progress: bool = True, quick: bool = False, callbacks: Sequence[Any] = (),
                  log: str | Path | None = None, log_formats: Sequence[str] = ("csv",),
-                 starts: str = "study") -> TrainReport:
+                 starts: str = "study", workspace_margin: float = WORKSPACE_MARGIN) -> TrainReport:
     """Train on ``from_study(study, cell, starts=starts)`` (inside `SafetyFilterWrapper` of the study's nominal
     filter when ``shield``; ``reward.intervention`` then penalises its changes of the action), save the model to
     `policy_path` ``(out)`` (the report's ``path``); seeded: the same arguments give the same policy (one thread).
 
     ``starts`` (`hocbf.envs.env.STARTS`): ``"study"``, the study's training sampler; ``"workspace"``, uniform over the ``[plot]``
-    window with any heading and every ``h >= 0`` (a policy to be filtered then sees the states the filter leads
-    it to).
+    window grown by ``workspace_margin`` window widths on every side, with any heading and every ``h >= 0`` (a
+    policy to be filtered then sees the states the filter leads it to, inside the window and past it).
 
     ``callbacks``: SB3 callbacks (``BaseCallback``) run beside the report's recorder; ``log``: a folder for SB3's
     logger in ``log_formats`` (any of `LOG_FORMATS`: ``csv`` writes ``progress.csv``, ``tensorboard`` event
@@ -172,6 +172,8 @@ def train_policy(study: str | Path, out: str | Path = "policy.zip", algo: str = 
         raise ConfigError(f"--steps must be >= 1, got {steps}")
     cls = algorithm(algo)
     check_starts(starts)
+    if starts == "workspace":
+        workspace_sampler(*study_scene(study, cell, quick)[:2], workspace_margin)  # a bad margin or window: now
     reward = check_reward(reward, shield)
     out = policy_path(out)
     report = TrainReport(out, algo.upper(), steps, shield, starts)
@@ -183,7 +185,7 @@ def train_policy(study: str | Path, out: str | Path = "policy.zip", algo: str = 
 
         def make() -> HocbfEnv:
             config, scene, system = study_scene(study, cell, quick)
-            env = scene_env(config, scene, system, reward, starts)
+            env = scene_env(config, scene, system, reward, starts, workspace_margin)
             if not shield:
                 return env
             # the shield is the study's nominal filter (what a designer has); the policy's action is its k
