@@ -11,6 +11,7 @@ import hocbf
 from hocbf import ConfigError
 
 SHIPPED = "studies/policies/unicycle-trpo.zip"
+RECOVER = "studies/policies/unicycle-trpo-recover.zip"  # from workspace starts: experiment 3's
 
 
 @pytest.fixture
@@ -123,16 +124,17 @@ def test_a_time_observing_policy_gets_the_time_it_was_trained_on(rl, tmp_path):
 
 
 def test_shipped_policy_reaches_the_goal_from_the_paper_starts(rl):
-    reached, _ = rl.goal_rate("studies/experiment1.toml", SHIPPED)
-    assert reached >= 0.9
+    for policy in (SHIPPED, RECOVER):
+        reached, _ = rl.goal_rate("studies/experiment1.toml", policy)
+        assert reached >= 0.9
 
 
 def test_trpo_studies_name_the_shipped_policy():
     from hocbf.study import load_study
 
-    for name in ("experiment1", "experiment3"):
+    for name, shipped in (("experiment1", SHIPPED), ("experiment3", RECOVER)):
         config = load_study(f"studies/{name}-trpo.toml")
-        assert config.controller.name == "policy" and config.controller.params["path"] == SHIPPED
+        assert config.controller.name == "policy" and config.controller.params["path"] == shipped
         assert config.controller.params["algo"] == "TRPO"
         base = load_study(f"studies/{name}.toml")
         assert config.barriers == base.barriers and config.cells == base.cells  # only the controller differs
