@@ -280,11 +280,14 @@ def placeholder(names: list[str], runs: Path) -> str:
     return f"*Not generated yet: no current run of {', '.join(names)} ({commands}).*\n"
 
 
-def copy_figures(name: str, runs: Path, text: str) -> list[str]:
-    """Copy the figures of ``runs/NAME`` that ``text`` shows as ``img/NAME-FIGURE.png`` to docs/img."""
+def copy_figures(name: str, runs: Path, text: str, others: tuple[str, ...] = ()) -> list[str]:
+    """Copy the figures of ``runs/NAME`` that ``text`` shows as ``img/NAME-FIGURE.png`` to docs/img (not those of
+    a longer name among ``others``: ``experiment3-trpo-…`` is that run's, not experiment3's)."""
     from hocbf.study.plots import plot_run
 
-    wanted = {m.group("file") for m in IMAGE.finditer(text) if m.group("file").startswith(f"{name}-")}
+    longer = [o for o in others if o.startswith(f"{name}-")]
+    wanted = {m.group("file") for m in IMAGE.finditer(text) if m.group("file").startswith(f"{name}-")
+              and not any(m.group("file").startswith(f"{o}-") for o in longer)}
     if not wanted:
         return []
     copied = []
@@ -327,7 +330,7 @@ def results_blocks(keys: list[str], options: Options, text: str = "") -> dict[st
             blocks[key] = placeholder([n for n in names_ if n not in runs], options.runs)
     if options.figures:
         for name in runs:
-            copy_figures(name, options.runs, text)
+            copy_figures(name, options.runs, text, tuple(runs))
     return blocks
 
 
