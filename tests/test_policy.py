@@ -11,7 +11,7 @@ import hocbf
 from hocbf import ConfigError
 
 SHIPPED = "studies/policies/unicycle-trpo.zip"
-RECOVER = "studies/policies/unicycle-trpo-recover.zip"  # from workspace starts: experiment 3's
+RECOVER = "studies/policies/unicycle-trpo-recover.zip"  # from workspace starts: the TRPO studies' policy
 
 
 @pytest.fixture
@@ -132,9 +132,9 @@ def test_shipped_policy_reaches_the_goal_from_the_paper_starts(rl):
 def test_trpo_studies_name_the_shipped_policy():
     from hocbf.study import load_study
 
-    for name, shipped in (("experiment1", SHIPPED), ("experiment3", RECOVER)):
+    for name in ("experiment1", "experiment3"):
         config = load_study(f"studies/{name}-trpo.toml")
-        assert config.controller.name == "policy" and config.controller.params["path"] == shipped
+        assert config.controller.name == "policy" and config.controller.params["path"] == RECOVER
         assert config.controller.params["algo"] == "TRPO"
         base = load_study(f"studies/{name}.toml")
         assert config.barriers == base.barriers and config.cells == base.cells  # only the controller differs
