@@ -232,11 +232,17 @@ def test_sigint_keeps_the_cell_that_finishes_while_shutting_down(tmp_path, monke
         return real(config, cell, progress)
 
     monkeypatch.setattr(runner, "run_cell", interrupted_during_first)
-    with pytest.raises(KeyboardInterrupt):
-        small().run(tmp_path, progress=False)
-    assert calls == ["u=0.6"]  # no new cell started ...
-    assert list(results_io.read_results(tmp_path)["cell"].unique()) == ["u=0.6"]  # ... the running one was kept
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    # Python's own handler before the run, whatever this process inherited (a suite started in the background,
+    # `pytest &` in a script, ignores SIGINT from the start): the run must put back exactly that one
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            small().run(tmp_path, progress=False)
+        assert calls == ["u=0.6"]  # no new cell started ...
+        assert list(results_io.read_results(tmp_path)["cell"].unique()) == ["u=0.6"]  # ... the running one was kept
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    finally:
+        signal.signal(signal.SIGINT, before)
 
 
 def _children(pid: int) -> list[int]:
