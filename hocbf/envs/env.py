@@ -105,14 +105,20 @@ class WorkspaceSampler:
 WORKSPACE_MARGIN = 0.5
 
 
+def check_margin(margin: float) -> float:
+    """``margin`` if it is a finite number >= 0 (window widths), else a `ConfigError` naming the option."""
+    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0 <= margin < math.inf:
+        raise ConfigError(f"--workspace-margin must be a finite number >= 0, got {margin!r} (window widths added "
+                          "on each side of the [plot] window)")
+    return margin
+
+
 def workspace_sampler(config, scene, margin: float = WORKSPACE_MARGIN) -> WorkspaceSampler:
     """The `WorkspaceSampler` of a study: its ``[plot]`` ``xlim`` × ``ylim``, grown by ``margin`` × its width and
     height on every side, over the ``[sampler]``'s two position entries; its heading entry (if it has a heading),
     its ``fill``, the scene's barriers."""
     spec, plot = config.sampler, config.plot
-    if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0 <= margin < math.inf:
-        raise ConfigError(f"--workspace-margin must be a finite number >= 0, got {margin!r} (window widths added "
-                          "on each side of the [plot] window)")
+    check_margin(margin)
     where = f"{config.source}: --starts workspace"
     if plot.xlim is None or plot.ylim is None:
         raise ConfigError(f"{where} draws positions from the [plot] window: give xlim = [x_min, x_max] and "
@@ -158,12 +164,11 @@ class HocbfEnv(gym.Env):
         self.system, self.barriers, self.goal, self.sampler = system, list(barriers), goal, sampler
         self.dt, self.steps, self.reward_spec = float(dt), int(steps), reward or Reward()
         self.with_time = time_varying(self.barriers, system.state_dim)
-        self.time_scale = float(dt) * int(steps) if time_scale is None else time_scale
-        if isinstance(self.time_scale, bool) or not isinstance(self.time_scale, (int, float)) or not (
-                0 < float(self.time_scale) < math.inf):
+        scale = float(dt) * int(steps) if time_scale is None else time_scale
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0 < scale < math.inf:
             raise ConfigError(f"HocbfEnv: time_scale must be a finite number > 0 (the time observed is t / "
                               f"time_scale), got {time_scale!r}")
-        self.time_scale = float(self.time_scale)
+        self.time_scale = float(scale)
         n, m = system.state_dim, system.control_dim
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (n + int(self.with_time),), np.float64)
         box = system.control_bounds

@@ -12,7 +12,7 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..output_path import writable_file
-from .env import WORKSPACE_MARGIN, HocbfEnv, Reward, check_starts, scene_env, study_scene, workspace_sampler
+from .env import WORKSPACE_MARGIN, HocbfEnv, Reward, check_margin, check_starts, scene_env, study_scene
 from .wrapper import SafetyFilterWrapper
 
 #: ``hocbf train-policy``'s default budget (environment steps) and network
@@ -172,8 +172,7 @@ def train_policy(study: str | Path, out: str | Path = "policy.zip", algo: str = 
         raise ConfigError(f"--steps must be >= 1, got {steps}")
     cls = algorithm(algo)
     check_starts(starts)
-    if starts == "workspace":
-        workspace_sampler(*study_scene(study, cell, quick)[:2], workspace_margin)  # a bad margin or window: now
+    check_margin(workspace_margin)
     reward = check_reward(reward, shield)
     out = policy_path(out)
     report = TrainReport(out, algo.upper(), steps, shield, starts)
