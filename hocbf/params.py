@@ -180,6 +180,12 @@ class RunTimeParams:
         self._packed = (seen, packed)
         return packed
 
+    def graph_vector(self) -> Tensor:
+        """`vector` with the autograd graph to each current value (``(P,)`` float64; a gradient of ``p`` reaches
+        the tensors that require grad)."""
+        parts = [_current(p.owner, p.attr, key).to(torch.float64).reshape(-1) for key, p in self.params.items()]
+        return torch.cat(parts) if parts else torch.zeros(0, dtype=torch.float64)
+
     @contextmanager
     def substituted(self, p: Tensor) -> Iterator[None]:
         """Within: each owner's attribute is its slice of ``p: (P,)`` (the trace reads them as inputs)."""

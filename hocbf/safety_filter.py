@@ -161,8 +161,10 @@ class SafetyFilter:
             why = "fast=False" if self.fast is False else "no accelerator registered"
             text = (f"rows: autodiff (torch.func) ({why}); QP: backend {self.solver.name!r} in torch "
                     f"({self.solver_reason})")
-        grads = (f"autodiff through backend {self.solver.name!r}" if getattr(self.solver, "differentiable", True)
-                 else f"none: backend {self.solver.name!r} is numpy (a call that asks for one is an error)")
+        fast = getattr(step, "gradient_path", lambda: None)() if step is not None else None
+        grads = (f"none: backend {self.solver.name!r} is numpy (a call that asks for one is an error)"
+                 if not getattr(self.solver, "differentiable", True) else fast if fast is not None
+                 else f"autodiff through backend {self.solver.name!r}")
         return f"{text}; gradients (where x, u_nominal, a run-time parameter or a residual's weight requires grad): {grads}"
 
     def _accelerated(self, x: Tensor, t: Tensor, u_nominal: Tensor | None, solve: bool) -> FilterResult | None:
@@ -171,6 +173,13 @@ class SafetyFilter:
             return None  # the compiled step checks shapes and dtypes itself, else autodiff
         step = self.compiled()
         return None if step is None else step.run(x, t, u_nominal, solve)
+
+    def _accelerated_grad(self, x: Tensor, t: Tensor, u_nominal: Tensor | None) -> FilterResult | None:
+        """The compiled step's differentiable result (its generated VJP and the QP's adjoint), or ``None``."""
+        if self.fast is False:
+            return None
+        run = getattr(self.compiled(), "run_differentiable", None)
+        return None if run is None else run(x, t, u_nominal)
 
     # the filter --------------------------------------------------------------------------------
     def constraints(self, x: Tensor, t: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -209,7 +218,8 @@ class SafetyFilter:
 
     def _filter(self, x: Tensor, t: Tensor, u_nominal: Tensor | None) -> FilterResult:
         if self.wants_grad(x, u_nominal):
-            return self._filter_autodiff(x, t, u_nominal)
+            result = self._accelerated_grad(x, t, u_nominal)
+            return result if result is not None else self._filter_autodiff(x, t, u_nominal)
         result = self._accelerated(x, t, u_nominal, solve=True)
         return result if result is not None else self._filter_autodiff(x, t, u_nominal)
 

@@ -146,8 +146,10 @@ def test_a_numpy_backend_asked_for_a_gradient_is_a_named_error():
     filt = unicycle_filter(solver="daqp")
     assert "gradients (where x, u_nominal, a run-time parameter or a residual's weight requires grad): none: " \
            "backend 'daqp' is numpy" in filt.describe()
-    assert "gradients (" in unicycle_filter().describe() and "autodiff through backend 'closed-form'" in \
-           unicycle_filter().describe()
+    fast = unicycle_filter().describe()
+    assert "gradients (" in fast and "rows: generated VJP (C); QP: the fused QP's adjoint on its active set" in fast
+    slow = SafetyFilter(make_system("unicycle"), unicycle_filter().cbfs, None, fast=False).describe()
+    assert "autodiff through backend 'closed-form'" in slow
     x, t = active_states(filt)
     with pytest.raises(ConfigError, match=r"x requires grad.*'daqp'.*active-set"):
         filt.filter(x.clone().requires_grad_(True), t)

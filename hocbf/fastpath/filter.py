@@ -34,6 +34,8 @@ from .rollout import FusedStep, fused_step
 from .program import TraceError
 from .explain import fix_for
 from .validate import disagreement
+from .step import remainders
+from .backward import VJP, build_vjp, differentiable_rows, fused_u
 
 if TYPE_CHECKING:
     from ..residual import ResidualModel
@@ -327,19 +329,9 @@ class FastFilter:
                 and not x.requires_grad)
 
     def _remainders(self, x: Tensor, t: Tensor) -> Tensor | None:
-        """The residuals' outputs packed per state as ``[Δ (r), Σ (m), margin]`` per barrier: ``(B, nr)``."""
-        parts = []
-        B, m = x.shape[0], self.source.system.control_dim
+        """The residuals' outputs packed per state (`remainders`), without a graph."""
         with torch.no_grad():
-            for cbf, res in zip(self.source.cbfs, self.source.residuals):
-                if res is None:
-                    continue
-                rem = res(x, t)
-                r = cbf.relative_degree
-                parts.append(rem.delta.to(x) if rem.delta is not None else x.new_zeros(B, r))
-                parts.append(rem.sigma.to(x) if rem.sigma is not None else x.new_zeros(B, m))
-                parts.append(rem.margin.to(x).reshape(B, 1) if rem.margin is not None else x.new_zeros(B, 1))
-        return torch.cat(parts, 1).contiguous() if parts else None
+            return remainders(self.source, x, t)
 
     def run(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None, solve: bool = True) -> FilterResult | None:
         """The generated code's result, or ``None`` where the autodiff filter must run instead."""
@@ -385,6 +377,75 @@ class FastFilter:
         if infeasible and getattr(self.source.solver, "policy", "slack") == "raise":
             raise_if_infeasible(out[:, kernel.offsets["status"]].to(torch.int64), B)
         return FusedResult(out, kernel.offsets, spec.q, spec.m)
+
+    def run_differentiable(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None) -> FilterResult | None:
+        """`run` with the graph kept from ``u`` (and the rows) to ``x``, ``u_nominal`` and the run-time parameters
+        (`backward`: the generated VJP and the QP's adjoint), or ``None`` where the autodiff filter must run: no C
+        kernel, not float64 on the CPU, a residual's weights or a parameter traced as a constant asked for."""
+        if self.backend != "c" or not self._differentiable_input(x, t, u_nominal):
+            return None
+        if any(res is not None and any(w.requires_grad for w in res.parameters()) for res in self.source.residuals):
+            return None
+        given = u_nominal is not None or self.source.controller is None
+        if given and u_nominal is None:
+            return None
+        if u_nominal is not None:
+            u_nominal = self.source.nominal(x, t, u_nominal)
+        try:
+            kernel = self._ensure(given)
+        except (ShapeError, NonFiniteError, UserCodeError):
+            return None
+        if kernel is None or kernel.c is None:
+            return None
+        if kernel.baked is not None and kernel.params.requires_grad():
+            return None  # the parameters are constants of this kernel: no gradient from it
+        vjp = self._vjp(kernel)
+        t = t.to(torch.float64)
+        values, graph = {"x": x.detach(), "t": t}, {"x": x}
+        if "r" in kernel.spec.inputs:
+            graph["r"] = remainders(self.source, x, t)
+        if "k" in kernel.spec.inputs:
+            graph["k"] = (u_nominal if u_nominal is not None else self.source.nominal(x, t)).to(torch.float64)
+        if "p" in kernel.spec.inputs:
+            graph["p"] = kernel.params.graph_vector()
+        values.update({name: v.detach().contiguous() for name, v in graph.items() if name != "x"})
+        arguments = [kernel.weights if name == "w" else values[name] for name in kernel.arguments[2:]]
+        made = differentiable_rows(kernel, vjp, values, graph, arguments)
+        if made is None:
+            return None  # a non-finite row: the autodiff filter names the state
+        (u_nom, A, b, h), out = made
+        if kernel.spec.qp is None:
+            result = self.source.solve(u_nom, A, b, x)
+            return FilterResult(result.u, u_nom, result.status, A, b, h, result.violation)
+        u, status = fused_u(out, kernel, (u_nom, A, b, h), self.source, x)
+        if bool((status != 0).any()) and getattr(self.source.solver, "policy", "slack") == "raise":
+            raise_if_infeasible(status, x.shape[0])
+        return FilterResult(u, u_nom, status, A, b, h, out[:, kernel.offsets["slack"]:kernel.width])
+
+    def _differentiable_input(self, x: Tensor, t: Tensor, u_nominal: Tensor | None) -> bool:
+        n = self.source.system.state_dim
+        ok = (isinstance(x, Tensor) and isinstance(t, Tensor) and x.dtype is torch.float64 and x.is_cpu
+              and x.dim() == 2 and x.shape[1] == n and t.dim() == 1 and t.shape[0] == x.shape[0])
+        return ok and (u_nominal is None or (isinstance(u_nominal, Tensor) and u_nominal.dtype is torch.float64
+                                             and u_nominal.is_cpu))
+
+    def _vjp(self, kernel: Kernel) -> VJP:
+        """``kernel``'s rows' VJP (`backward.build_vjp`), built on the first differentiable call."""
+        if kernel.vjp is None:
+            kernel.vjp = build_vjp(self.source, kernel)
+        return kernel.vjp
+
+    def gradient_path(self) -> str | None:
+        """How gradients run where the generated code runs (``None``: it does not)."""
+        kernel = self._kernels.get(self.source.controller is None)
+        if kernel is None or kernel.c is None:
+            return None
+        vjp = self._vjp(kernel)
+        rows = "generated VJP (C)" if vjp.c is not None else f"VJP in torch ({vjp.why_torch})"
+        qp = ("the fused QP's adjoint on its active set (KKT; relaxed states: backend "
+              f"{self.source.solver.name!r}'s relaxed solve)" if kernel.spec.qp is not None
+              else f"autodiff through backend {self.source.solver.name!r}")
+        return f"rows: {rows}; QP: {qp}; a residual's weights: autodiff"
 
     def _solve(self, kernel: Kernel, out: Tensor, x: Tensor, solve: bool) -> FilterResult:
         """The filter's own backend on the generated constraints."""

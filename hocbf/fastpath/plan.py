@@ -51,6 +51,8 @@ class Kernel:
     weights: Tensor | None = None
     #: the components as they were traced (`FastFilter._snapshot`), compared on every call
     seen: tuple = ()
+    #: the rows' VJP (`backward.build_vjp`), built on the first call that asks for a gradient
+    vjp: object = None
 
     def __post_init__(self) -> None:
         layout = self.spec.layout(False)

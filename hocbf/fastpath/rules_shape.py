@@ -203,10 +203,16 @@ def _h_gather(a, dim, index, sparse_grad=False):
     return np.take_along_axis(a, _index_array(index), axis=_dim(dim, a.ndim))
 
 
+def _put(out: np.ndarray, where: tuple, src) -> None:
+    """``out[where] = src``; a 0-d ``src`` into one entry stores its scalar (numpy would store the array itself)."""
+    src = arr(src)
+    out[where] = src[()] if src.ndim == 0 else src
+
+
 @_register("select_backward")
 def _h_select_backward(g, sizes, dim, index):
     out = _full(sizes, 0.0)
-    out[_slicer(len(sizes), dim, index)] = arr(g)
+    _put(out, _slicer(len(sizes), dim, index), g)
     return out
 
 
@@ -220,7 +226,7 @@ def _h_slice_backward(g, sizes, dim, start, end, step):
 @_register("select_scatter")
 def _h_select_scatter(a, src, dim, index):
     out = _obj(a).copy()
-    out[_slicer(out.ndim, dim, index)] = arr(src)
+    _put(out, _slicer(out.ndim, dim, index), src)
     return out
 
 

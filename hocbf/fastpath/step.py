@@ -55,6 +55,22 @@ def step_function(source: SafetyFilter, inputs: Sequence[str],
     return exact_arity(call, len(names))
 
 
+def remainders(source: SafetyFilter, x: Tensor, t: Tensor) -> Tensor | None:
+    """The residuals' outputs packed per state as ``[Δ (r), Σ (m), margin]`` per barrier: ``(B, nr)`` (with the
+    graph to ``x`` where grad mode is on)."""
+    parts = []
+    B, m = x.shape[0], source.system.control_dim
+    for cbf, res in zip(source.cbfs, source.residuals):
+        if res is None:
+            continue
+        rem = res(x, t)
+        r = cbf.relative_degree
+        parts.append(rem.delta.to(x) if rem.delta is not None else x.new_zeros(B, r))
+        parts.append(rem.sigma.to(x) if rem.sigma is not None else x.new_zeros(B, m))
+        parts.append(rem.margin.to(x).reshape(B, 1) if rem.margin is not None else x.new_zeros(B, 1))
+    return torch.cat(parts, 1).contiguous() if parts else None
+
+
 class _Functional:
     """``owner`` with some of its functions replaced (``functions``); every other attribute read through."""
 
@@ -112,6 +128,5 @@ def functional_jet(cbf) -> Callable[[Tensor, Tensor], object]:
 
 def exact_arity(fn: Callable[..., tuple[Tensor, ...]], n: int) -> Callable[..., tuple[Tensor, ...]]:
     """``fn`` as a function of exactly ``n`` positional arguments (``make_fx`` needs the arity)."""
-    fns = {2: lambda a, b: fn(a, b), 3: lambda a, b, c: fn(a, b, c), 4: lambda a, b, c, d: fn(a, b, c, d),
-           5: lambda a, b, c, d, e: fn(a, b, c, d, e)}
-    return fns[n]
+    names = ", ".join(f"a{i}" for i in range(n))
+    return eval(f"lambda {names}: fn({names})", {"fn": fn})  # noqa: S307 - a fixed lambda of n names
