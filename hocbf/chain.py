@@ -88,7 +88,10 @@ class HOCBF:
 
     Args:
         alphas: one class-K function per order (or one for all; names such as ``"linear"``).
-        c: the constants ``c_1 … c_r`` (or one for all).
+        c: the constants ``c_1 … c_r`` (or one for all). A float tensor of shape ``(r,)`` (or ``()``) makes
+            them a run-time parameter of the filter, ``"<barrier>.c"``: read at every call (the generated
+            code too), set by `SafetyFilter.update`, and differentiable (a ``c`` that requires grad gets a
+            gradient of ``u``: learning the constants).
         relative_degree: overrides the barrier's declared one; else detected on samples.
         tol: the relative tolerance of the detection (``|L_g L_f^j h| <= tol·|∇L_f^j h|·|g|`` counts as
             zero: the same answer in any units of ``h``, see `detect_relative_degree`).
@@ -127,6 +130,12 @@ class HOCBF:
         for j, alpha in enumerate(self.alphas):
             for i, a in enumerate(alpha if isinstance(alpha, tuple) else (alpha,)):
                 check_class_k(a, f"HOCBF alphas[{j}] of {self.row_names[i] if isinstance(alpha, tuple) else barrier.name}")
+        #: the constants as a tensor, where ``c`` was given as one (a run-time parameter ``"<barrier>.c"``)
+        self.c_tensor: Tensor | None = None
+        self.K_tensor: Tensor | None = None
+        if isinstance(c, Tensor):
+            self.c_tensor = _gain_tensor(c, r, f"HOCBF constants c of {barrier.name}")
+            c = self.c_tensor.detach().reshape(-1).tolist() if self.c_tensor.dim() else float(self.c_tensor)
         constants = _per_row(c, r, self.q, "c")
         if any(isinstance(v, (str, bool)) for cj in constants for v in (cj if isinstance(cj, tuple) else (cj,))):
             raise ConfigError(f"HOCBF constants c must be numbers, got c = {c!r}")
@@ -144,7 +153,14 @@ class HOCBF:
 
         ``c_j`` are the negated roots of ``s^r + k_{r-1}s^{r-1} + … + k_0`` (largest first);
         ``K`` must be Hurwitz; with complex poles the ECBF row is used as is (no real ``ψ_j``).
+        A float tensor ``K: (r,)`` is a run-time parameter of the filter, ``"<barrier>.K"``: the row is then
+        the ECBF row ``h^(r) + Σ k_j h^(j) >= 0`` itself (the same row), read at every call and
+        differentiable in ``K`` (Hurwitz is checked here, on its value at construction).
         """
+        K_tensor = None
+        if isinstance(K, Tensor):
+            K_tensor = _gain_tensor(K, None, f"ECBF gain K of {barrier.name}")
+            K = K_tensor.detach().reshape(-1).tolist()
         K = _numbers(K, "ECBF gain K")
         if not K or not all(math.isfinite(k) for k in K):
             raise ConfigError(f"ECBF gain K must be a non-empty list of finite numbers, got {K}")
@@ -160,8 +176,16 @@ class HOCBF:
                               f"{self.relative_degree} on {system.name}")
         self.c = c
         self.K = K
+        self.K_tensor = K_tensor
         self._complex_poles = complex_poles
         return self
+
+    @property
+    def tensor_constants(self) -> tuple[tuple[str, str], ...]:
+        """The constants given as tensors: ``(name, attribute)`` pairs, the filter's run-time parameters
+        ``"<barrier>.<name>"`` (`hocbf.params`)."""
+        return tuple((name, attr) for name, attr in (("c", "c_tensor"), ("K", "K_tensor"))
+                     if getattr(self, attr) is not None)
 
     @classmethod
     def for_initial_set(cls, barrier: Barrier, system: System, alphas: AlphaLike | Sequence[AlphaLike],
@@ -239,7 +263,7 @@ class HOCBF:
         for j in range(self.relative_degree):
             out.append(psi[0])
             if j < self.relative_degree - 1:
-                psi = _chain_step(psi, self.alphas[j], self.c[j])
+                psi = _chain_step(psi, self.alphas[j], self._c(j))
         return torch.stack(out, dim=-1)
 
     def constraint(self, x: Tensor, t: Tensor, residual: ResidualModel | None = None) -> tuple[Tensor, Tensor]:
@@ -259,17 +283,27 @@ class HOCBF:
 
     def row_from_jet(self, jet: Jet, margin: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """`constraint_from_jet` without the finiteness check (no data-dependent branch: traceable)."""
-        if self._complex_poles:  # the ECBF row itself: h^(r) + Σ k_j h^(j) >= 0
-            b = -(jet.drift + jet.values @ torch.as_tensor(self.K, dtype=jet.values.dtype, device=jet.values.device))
+        if self._complex_poles or self.K_tensor is not None:  # the ECBF row itself: h^(r) + Σ k_j h^(j) >= 0
+            K = self.K_tensor if self.K_tensor is not None else torch.as_tensor(self.K)
+            b = -(jet.drift + jet.values @ K.to(dtype=jet.values.dtype, device=jet.values.device).reshape(-1))
         else:
             series = taylor.from_derivatives([*jet.values.unbind(-1), jet.drift])
             for j in range(self.relative_degree):
-                series = _chain_step(series, self.alphas[j], self.c[j])
+                series = _chain_step(series, self.alphas[j], self._c(j))
             b = -series[0]
         a = jet.gain
         if margin is not None:
             b = b + margin
         return a, b
+
+    def _c(self, j: int):
+        """``c_{j+1}``: the tensor's entry where the constants are a run-time parameter, else the number."""
+        if self.c_tensor is None:
+            if self.K_tensor is not None:  # the ψ_j of the current K: its poles
+                roots = np.roots([1.0, *reversed(self.K_tensor.detach().reshape(-1).tolist())])
+                return sorted((-roots.real).tolist(), reverse=True)[j]
+            return self.c[j]
+        return self.c_tensor[j] if self.c_tensor.dim() else self.c_tensor
 
     def block(self, a: Tensor, b: Tensor, jet: Jet) -> tuple[Tensor, Tensor, Tensor]:
         """Rows ``a, b`` of this HOCBF and ``h`` from its jet as ``(B, k, m)``, ``(B, k)``, ``(B, k)``."""
@@ -305,6 +339,16 @@ class HOCBF:
     def __repr__(self) -> str:
         kind = f"K={self.K}" if self.K is not None else f"alphas={self.alphas}, c={self.c}"
         return f"HOCBF({self.barrier.name} on {self.system.name}, r={self.relative_degree}, {kind})"
+
+
+def _gain_tensor(value: Tensor, r: int | None, name: str) -> Tensor:
+    """``value`` checked to be a float tensor of shape ``()`` or ``(r,)`` (``r=None``: any 1-D), kept as given (so
+    that a gradient reaches it)."""
+    if not value.is_floating_point() or value.dim() > 1 or (value.dim() == 1 and r is not None and len(value) != r) \
+            or (r is None and value.dim() != 1):
+        want = "a 1-D float tensor" if r is None else f"a float tensor of shape () or ({r},) (relative degree {r})"
+        raise ConfigError(f"{name} must be {want}, got {value.dtype} of shape {tuple(value.shape)}")
+    return value
 
 
 def _check_starts(name: str, system: System, x0) -> Tensor:

@@ -61,20 +61,30 @@ def declared(owner: Any) -> tuple[str, ...]:
 class RunTimeParams:
     """The run-time parameters of ``owners`` (``(name, object)`` pairs: barriers, then the controller)."""
 
-    def __init__(self, owners: Sequence[tuple[str, Any]]) -> None:
+    def __init__(self, owners: Sequence[tuple[str, Any] | tuple[str, Any, Sequence[tuple[str, Any, str]]]]) -> None:
+        """``owners``: ``(name, object)`` pairs, or ``(name, object, extra)`` where ``extra`` holds
+        ``(key, holder, attribute)`` triples named under the same label (a chain's tensor constants)."""
         self.params: dict[str, Param] = {}
         seen: set[int] = set()
         counts: dict[str, int] = {}
         offset = 0
-        for name, owner in owners:
-            if owner is None or id(owner) in seen or not declared(owner):
+        for name, owner, *more in owners:
+            extra = list(more[0]) if more else []
+            fresh = owner is not None and id(owner) not in seen
+            entries = [(attr, owner, attr) for attr in declared(owner)] if fresh else []
+            entries += extra
+            if not entries:
                 continue
-            seen.add(id(owner))
+            if owner is not None:
+                seen.add(id(owner))
             counts[name] = counts.get(name, 0) + 1
             label = name if counts[name] == 1 else f"{name}#{counts[name]}"
-            for attr in declared(owner):
-                value = _current(owner, attr, f"{label}.{attr}")
-                param = Param(f"{label}.{attr}", owner, attr, tuple(value.shape), offset)
+            for key, holder, attr in entries:
+                value = _current(holder, attr, f"{label}.{key}")
+                param = Param(f"{label}.{key}", holder, attr, tuple(value.shape), offset)
+                if param.key in self.params:
+                    raise ConfigError(f"run-time parameter {param.key!r} is declared twice (a barrier attribute "
+                                      f"named like its chain's tensor constants {key!r}): rename the attribute")
                 self.params[param.key] = param
                 offset += param.size
         self.size = offset
@@ -82,8 +92,11 @@ class RunTimeParams:
 
     @classmethod
     def of(cls, source: Any) -> RunTimeParams:
-        """The run-time parameters of a `SafetyFilter`'s barriers and controller."""
-        owners = [(cbf.barrier.name, cbf.barrier) for cbf in source.cbfs]
+        """The run-time parameters of a `SafetyFilter`'s barriers (with their chains' constants given as tensors,
+        ``"<barrier>.c"`` / ``"<barrier>.K"``) and controller."""
+        owners: list = [(cbf.barrier.name, cbf.barrier,
+                         [(key, cbf, attr) for key, attr in getattr(cbf, "tensor_constants", ())])
+                        for cbf in source.cbfs]
         if source.controller is not None:
             owners.append((source.controller.name, source.controller))
         return cls(owners)
