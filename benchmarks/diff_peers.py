@@ -9,7 +9,8 @@ seeded) of each size ``rows × inputs`` in (6, 2), (8, 4), (12, 6), (16, 8): eac
 multipliers in [0.5, 1.5]; every other row has a slack in [0.1, 1]), so the active set is strict and the
 gradient unique. The loss is ``Σ u*·w`` for a fixed random ``w``, differentiated to ``A``, ``b`` and ``k``.
 Methods: hocbf's torch ``active-set`` backend (``make_solver("active-set")(QPProblem(k, A, b, lb, ub))``, as
-the tests call it); qpth's ``QPFunction`` (defaults) on ``Q = I, p = −k, G = [−A; I; −I], h = [−b; ub; −lb]``;
+the tests call it); ``hocbf.qp_layer`` (the dense QP in C forward, the adjoint on its active set in C backward);
+qpth's ``QPFunction`` (defaults) on ``Q = I, p = −k, G = [−A; I; −I], h = [−b; ub; −lb]``;
 cvxpylayers' ``CvxpyLayer`` (its default, diffcp with SCS, serial) with parameters ``A, b, k, lb, ub``, at
 SCS's own tolerance (1e-4) and at 1e-8.
 Timed per batch, the median of ``--reps`` runs after a warm-up: the forward under ``torch.no_grad`` and the
@@ -96,6 +97,13 @@ def hocbf_layer() -> Layer:
             raise RuntimeError(f"active-set: {int((result.status != OPTIMAL).sum())} states not OPTIMAL")
         return result.u
     return solve
+
+
+def hocbf_qp_layer() -> Layer:
+    """``hocbf.qp_layer``: the dense QP in C forward, its adjoint on the active set in C backward."""
+    from hocbf import qp_layer
+
+    return qp_layer
 
 
 def qpth_layer() -> Layer:
@@ -235,6 +243,7 @@ def size_row(q: int, m: int, batch: int, reps: int, fd_states: int, seed: int) -
     methods["hocbf active-set"].update(  # the reference itself: its errors are the independent checks'
         setup_s=0.0, u_error=check["u_vs_quadprog"], u_error_median=None, grad_error=check["grad_vs_fd"],
         grad_error_max=check["grad_vs_fd_max"], grad_error_median=None)
+    methods["hocbf qp_layer"] = measure(hocbf_qp_layer, data, ref, reps)
     methods["qpth"] = measure(qpth_layer, data, ref, reps)
     methods["cvxpylayers"] = measure(lambda: cvxpylayers_layer(q, m), data, ref, reps)
     methods[f"cvxpylayers eps={TIGHT:g}"] = measure(lambda: cvxpylayers_layer(q, m, TIGHT), data, ref, reps)
@@ -245,16 +254,16 @@ def size_row(q: int, m: int, batch: int, reps: int, fd_states: int, seed: int) -
 
 def table(rows: list[dict]) -> str:
     """The markdown table of every size and method."""
-    lines = ["| problem | method | forward ms | fwd+bwd ms | fwd+bwd ÷ hocbf | u error | gradient error |",
+    lines = ["| problem | method | forward ms | fwd+bwd ms | fwd+bwd ÷ hocbf qp_layer | u error | gradient error |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
-        base = r["methods"]["hocbf active-set"].get("forward_backward_s")
+        base = r["methods"]["hocbf qp_layer"].get("forward_backward_s")
         for name, f in r["methods"].items():
             if "error" in f:
                 lines.append(f"| {r['problem']} | {name} | failed: {f['error'].replace('|', '/')} | | | | |")
                 continue
             ratio = f"{f['forward_backward_s'] / base:.1f}×" if base else "–"
-            if name.startswith("hocbf"):
+            if name == "hocbf active-set":
                 errors = f"{f['u_error']:.1e} † | {f['grad_error_max']:.1e} †"
             else:
                 errors = (f"{f['u_error']:.1e} ({f['u_error_median']:.0e}) | "

@@ -18,6 +18,7 @@ from .system import System
 from .actuator import ActuatedSystem, with_actuator  # noqa: F401 - a first-order actuator lag as a model
 from . import fastpath as _fastpath  # noqa: E402,F401 - hocbf.fastpath (its "fast" accelerator: an entry point)
 from .fastpath import explain  # noqa: E402 - every op of a filter's user functions and whether the fast path covers it
+from .fastpath import qp_layer  # noqa: E402 - the filter's QP as a batched, exact, differentiable layer
 from .plant import ModelPlant, Plant, simulate_plant  # noqa: E402
 
 
@@ -41,5 +42,5 @@ __all__ = [
     "NonFiniteError", "OPTIMAL", "RELAXED", "Power", "QPBackend", "QPProblem", "QPResult", "RelativeDegreeError",
     "Remainder", "ResidualModel", "SafetyFilter", "ShapeError", "System", "Trajectory", "UnknownPluginError",
     "UserCodeError", "ZeroResidual", "detect_relative_degree", "make", "make_barrier", "make_controller", "make_solver",
-    "make_plant", "make_system", "explain", "ModelPlant", "Plant", "plugins", "register", "rk4_step", "simulate", "simulate_plant", *_LEARNING,
+    "make_plant", "make_system", "explain", "qp_layer", "ModelPlant", "Plant", "plugins", "register", "rk4_step", "simulate", "simulate_plant", *_LEARNING,
 ]

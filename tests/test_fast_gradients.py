@@ -133,7 +133,7 @@ def test_the_c_adjoint_equals_its_torch_form_on_random_qps_degenerate_ones_inclu
     u, k, A, b = sol.u[ok], k[ok], A[ok], b[ok]
     v = torch.randn(len(u), m, generator=g, dtype=torch.float64)
     want = qp_adjoint(u, k, A, b, lb.expand(len(u), m), ub.expand(len(u), m), v)
-    got = c_qp_adjoint(u, k, A, b, tuple(lb.tolist()), tuple(ub.tolist()), v)
+    got = c_qp_adjoint(u, k, A, b, lb, ub, v)
     for w_, g_ in zip(want, got):
         assert torch.isfinite(g_).all()
         torch.testing.assert_close(g_, w_, rtol=1e-9, atol=1e-10)

@@ -15,7 +15,8 @@ from ..errors import FastPathWarning
 from .explain import explain
 from .filter import FastFilter, accelerate, compile_filter
 from .program import TraceError
+from .qp_layer import qp_layer
 from .threads import get_threads, set_threads
 
 __all__ = ["BuildError", "FastFilter", "FastPathWarning", "TraceError", "accelerate", "cache_dir",
-           "compile_filter", "compiler", "explain", "get_threads", "set_threads"]
+           "compile_filter", "compiler", "explain", "get_threads", "qp_layer", "set_threads"]

@@ -249,42 +249,73 @@ def _gram_solve(C: Tensor, active: Tensor, rhs: Tensor) -> Tensor:
 
 
 @lru_cache(maxsize=64)
-def adjoint_kernel(m: int, q: int, lb: tuple[float, ...], ub: tuple[float, ...]):
-    """``hocbf_adjoint(B, u, k, A, b, v, gk, gA, gb)``: `qp_adjoint` in C for ``m`` inputs, ``q`` rows and the box."""
-    c_float = lambda v: "INFINITY" if v == math.inf else "(-INFINITY)" if v == -math.inf else repr(float(v))  # noqa: E731
+def adjoint_kernel(m: int, q: int):
+    """``hocbf_adjoint(B, u, k, A, b, lb, ub, v, gk, gA, gb)``: `qp_adjoint` in C for ``m`` inputs and ``q`` rows
+    (``lb, ub: (B, m)``, infinite where a face is absent)."""
     source = "\n".join([
         C_PRELUDE,
         f"#define HOCBF_ADJ_MAXQ {q}", f"#define HOCBF_ADJ_MAXM {m}", f"#define HOCBF_ADJ_TIGHT {TIGHT!r}",
         f"#define HOCBF_ADJ_ACTIVE {ACTIVE!r}", f"#define HOCBF_ADJ_DEP {DEP!r}",
         c_source("adjoint.c"),
-        f"static const double ALB[{m}] = {{{', '.join(map(c_float, lb))}}};",
-        f"static const double AUB[{m}] = {{{', '.join(map(c_float, ub))}}};",
         "int64_t hocbf_adjoint(int64_t B, const double* restrict u, const double* restrict k, const double* restrict A,",
-        "                      const double* restrict b, const double* restrict v, double* restrict gk,",
-        "                      double* restrict gA, double* restrict gb) {",
+        "                      const double* restrict b, const double* restrict lb, const double* restrict ub,",
+        "                      const double* restrict v, double* restrict gk, double* restrict gA, double* restrict gb) {",
         "    for (int64_t i = 0; i < B; ++i)",
-        f"        hocbf_qp_adjoint({m}, {q}, u + i * {m}, k + i * {m}, A + i * {q * m}, b + i * {q}, ALB, AUB,",
-        f"                         v + i * {m}, gk + i * {m}, gA + i * {q * m}, gb + i * {q});",
+        f"        hocbf_qp_adjoint({m}, {q}, u + i * {m}, k + i * {m}, A + i * {q * m}, b + i * {q}, lb + i * {m},",
+        f"                         ub + i * {m}, v + i * {m}, gk + i * {m}, gA + i * {q * m}, gb + i * {q});",
         "    return 0;",
         "}",
     ])
     lib = build(source)
     fn = lib.hocbf_adjoint
-    fn.argtypes = [ctypes.c_int64] + [ctypes.c_void_p] * 8
+    fn.argtypes = [ctypes.c_int64] + [ctypes.c_void_p] * 10
     fn.restype = ctypes.c_int64
     fn._hocbf_lib = lib
     return fn
 
 
-def c_qp_adjoint(u: Tensor, k: Tensor, A: Tensor, b: Tensor, lb: tuple[float, ...], ub: tuple[float, ...],
-                 v: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """`qp_adjoint` by `adjoint_kernel` (float64, the kernel's constant box ``lb, ub``)."""
+def c_qp_adjoint(u: Tensor, k: Tensor, A: Tensor, b: Tensor, lb: Tensor | None, ub: Tensor | None, v: Tensor
+                 ) -> tuple[Tensor, Tensor, Tensor]:
+    """`qp_adjoint` by `adjoint_kernel` (float64; ``lb, ub: (B, m)`` or ``(m,)`` or ``None``)."""
     B, q, m = A.shape
-    ins = [t.to(torch.float64).contiguous() for t in (u, k, A, b, v)]
+    box = [torch.full((B, m), sign * math.inf, dtype=torch.float64) if side is None else side.to(torch.float64)
+           .expand(B, m) for side, sign in ((lb, -1), (ub, 1))]
+    ins = [t.to(torch.float64).contiguous() for t in (u, k, A, b, *box, v)]
     gk, gA, gb = torch.empty(B, m, dtype=torch.float64), torch.empty(B, q, m, dtype=torch.float64), \
         torch.empty(B, q, dtype=torch.float64)
-    adjoint_kernel(m, q, lb, ub)(B, *[t.data_ptr() for t in ins], gk.data_ptr(), gA.data_ptr(), gb.data_ptr())
+    adjoint_kernel(m, q)(B, *[t.data_ptr() for t in ins], gk.data_ptr(), gA.data_ptr(), gb.data_ptr())
     return gk, gA, gb
+
+
+class AdjointQP(torch.autograd.Function):
+    """An exact QP solution ``u`` (computed elsewhere) as a function of ``(k, A, b)``, backward by `qp_adjoint`
+    in C (the box ``lb, ub`` a constant)."""
+
+    @staticmethod
+    def forward(ctx, u: Tensor, k: Tensor, A: Tensor, b: Tensor, lb: Tensor | None, ub: Tensor | None):  # type: ignore[override]
+        u = u.detach().clone()
+        ctx.save_for_backward(u, k.detach(), A.detach(), b.detach())
+        ctx.box = (lb, ub)
+        return u
+
+    @staticmethod
+    def backward(ctx, v):  # type: ignore[override]
+        u, k, A, b = ctx.saved_tensors
+        gk, gA, gb = c_qp_adjoint(u, k, A, b, *ctx.box, v)
+        return None, gk.to(k.dtype), gA.to(A.dtype), gb.to(b.dtype), None, None
+
+
+def with_adjoint(u0: Tensor, status: Tensor, k: Tensor, A: Tensor, b: Tensor, lb: Tensor | None, ub: Tensor | None,
+                 relaxed_solve) -> Tensor:
+    """``u0: (B, m)``, an exact solution of the QP with statuses ``status: (B,)``, with the graph to ``(k, A, b)``:
+    the adjoint on the optimal states, ``relaxed_solve(indices)``'s gradient (a differentiable solve of those
+    states' relaxed QP) on the others; the values stay ``u0``'s."""
+    u = AdjointQP.apply(u0, k, A, b, lb, ub)
+    relaxed = torch.nonzero(status != OPTIMAL).flatten()
+    if relaxed.numel():
+        solved = relaxed_solve(relaxed)
+        u = u.index_put((relaxed,), u0[relaxed].to(solved) + (solved - solved.detach()))
+    return u
 
 
 class Rows(torch.autograd.Function):
@@ -310,22 +341,6 @@ class Rows(torch.autograd.Function):
                     for g, s in zip((g_unom, gA, gb, gh), plan.cotangent_shapes()))
         grads = plan.vjp(plan.values, cot)
         return (None, *(grads.get(name) if name in grads and plan.wants[name] else None for name in WRT))
-
-
-class QP(torch.autograd.Function):
-    """The fused QP's ``u`` (from the kernel) as a function of ``(k, A, b)``, backward by `qp_adjoint`."""
-
-    @staticmethod
-    def forward(ctx, u: Tensor, k: Tensor, A: Tensor, b: Tensor, box: tuple[tuple[float, ...], tuple[float, ...]]):  # type: ignore[override]
-        u = u.clone()
-        ctx.save_for_backward(u, k, A, b)
-        ctx.box = box
-        return u
-
-    @staticmethod
-    def backward(ctx, v):  # type: ignore[override]
-        u, k, A, b = ctx.saved_tensors
-        return None, *c_qp_adjoint(u, k, A, b, *ctx.box, v), None
 
 
 class _NonFinite(Exception):
@@ -373,16 +388,12 @@ def fused_u(out: Tensor, kernel: Kernel, rows: tuple[Tensor, ...], source: Safet
             ) -> tuple[Tensor, Tensor]:
     """The fused QP's ``u: (B, m)`` with its graph to the rows, and the statuses ``(B,)``: the adjoint on the
     optimal states, the torch backend's relaxed solve's gradient on the relaxed ones (values: the kernel's)."""
-    off, m = kernel.offsets, kernel.spec.m
-    u0 = out[:, off["u"]:off["u"] + m]
+    off, spec = kernel.offsets, kernel.spec
+    u0 = out[:, off["u"]:off["u"] + spec.m]
     status = out[:, off["status"]].to(torch.int64)
     u_nom, A, b, _ = rows
-    spec = kernel.spec
-    box = (tuple(-math.inf for _ in range(m)) if spec.lb is None else tuple(map(float, spec.lb)),
-           tuple(math.inf for _ in range(m)) if spec.ub is None else tuple(map(float, spec.ub)))
-    u = QP.apply(u0, u_nom, A, b, box)
-    relaxed = torch.nonzero(status != OPTIMAL).flatten()
-    if relaxed.numel():
-        solved = source.solve(u_nom[relaxed], A[relaxed], b[relaxed], x[relaxed].detach()).u
-        u = u.index_put((relaxed,), u0[relaxed] + (solved - solved.detach()))
+    box = [None if side is None else torch.tensor([float(v) for v in side], dtype=torch.float64)
+           for side in (spec.lb, spec.ub)]
+    u = with_adjoint(u0, status, u_nom, A, b, *box,
+                     lambda i: source.solve(u_nom[i], A[i], b[i], x[i].detach()).u)
     return u, status
