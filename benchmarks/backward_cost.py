@@ -3,7 +3,9 @@
 For every problem of `catalogue.CATALOGUE` (16 systems and barriers written as users write them) at a batch
 of ``B`` states: how the gradient runs (`SafetyFilter.describe`), the generated forward without a graph, the
 forward that keeps one, the backward of ``(u · w).sum()`` with respect to ``x``, and the same forward and
-backward through the autodiff filter (``fast=False``); the fast gradient's error relative to autodiff's.
+backward through the autodiff filter (``fast=False``); the fast gradient's error relative to the largest
+autodiff gradient; and the backward's cost on the batch's feasible states alone (a relaxed state's gradient
+comes from the torch backend's relaxed solve).
 Interleaved, best of ``--repeat``, single-threaded.
 
     python benchmarks/backward_cost.py [--batch 10000] [--repeat 5] [--only name,...]
@@ -68,12 +70,17 @@ def measure(name: str, B: int, repeat: int) -> dict[str, object]:
     graph, backward = min(r[0] for r in runs), min(r[1] for r in runs)
     slow_total = min(sum(both(slow, "slow")) for _ in range(max(1, repeat // 2)))
     g_fast, g_slow = grads["fast"], grads["slow"]
-    scale = g_slow.abs().amax(1, keepdim=True).clamp_min(1e-12)
-    err = float(((g_fast - g_slow).abs() / scale).max())
-    total = graph + backward
-    return {"problem": name, "gradients": path, "forward_ms": fwd, "forward_graph_ms": graph,
-            "backward_ms": backward, "backward_over_forward": backward / fwd, "autodiff_total_ms": slow_total,
-            "speedup": slow_total / total, "error_vs_autodiff": err}
+    err = float((g_fast - g_slow).abs().max() / g_slow.abs().max().clamp_min(1e-300))  # relative to the gradients' scale
+    with torch.no_grad():
+        optimal = filt.filter(x, t).status == 0
+    # the same on the feasible states alone (a relaxed state's gradient is the torch backend's relaxed solve)
+    x, t, w = x[optimal], t[optimal], w[optimal]
+    fwd_ok = best(lambda: forward(filt), repeat)
+    back_ok = min(both(filt, "fast")[1] for _ in range(repeat))
+    return {"problem": name, "gradients": path, "relaxed": 1 - float(optimal.double().mean()), "forward_ms": fwd,
+            "forward_graph_ms": graph, "backward_ms": backward, "backward_over_forward": backward / fwd,
+            "feasible_backward_over_forward": back_ok / fwd_ok, "autodiff_total_ms": slow_total,
+            "speedup": slow_total / (graph + backward), "error_vs_autodiff": err}
 
 
 def main(argv: list[str] | None = None) -> list[dict[str, object]]:
@@ -85,15 +92,16 @@ def main(argv: list[str] | None = None) -> list[dict[str, object]]:
     torch.set_num_threads(1)
     names = [n for n in CATALOGUE if not args.only or n in args.only.split(",")]
     rows = []
-    print("| problem | gradients | forward (ms) | backward (ms) | backward ÷ forward | fwd+bwd, autodiff (ms) | "
-          "speed-up | error vs autodiff |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| problem | gradients | relaxed states | forward (ms) | backward (ms) | backward ÷ forward | the same, "
+          "feasible states only | fwd+bwd, autodiff (ms) | speed-up | gradient error vs autodiff |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for name in names:
         row = measure(name, args.batch, args.repeat)
         rows.append(row)
-        print(f"| {name} | {row['gradients']} | {row['forward_ms']:.2f} | {row['backward_ms']:.2f} | "
-              f"{row['backward_over_forward']:.1f}× | {row['autodiff_total_ms']:.0f} | {row['speedup']:.0f}× | "
-              f"{row['error_vs_autodiff']:.1e} |", flush=True)
+        print(f"| {name} | {row['gradients']} | {row['relaxed']:.0%} | {row['forward_ms']:.2f} | "
+              f"{row['backward_ms']:.2f} | {row['backward_over_forward']:.1f}× | "
+              f"{row['feasible_backward_over_forward']:.1f}× | {row['autodiff_total_ms']:.0f} | "
+              f"{row['speedup']:.0f}× | {row['error_vs_autodiff']:.1e} |", flush=True)
     return rows
 
 

@@ -162,9 +162,9 @@ class SafetyFilter:
             text = (f"rows: autodiff (torch.func) ({why}); QP: backend {self.solver.name!r} in torch "
                     f"({self.solver_reason})")
         fast = getattr(step, "gradient_path", lambda: None)() if step is not None else None
-        grads = (f"none: backend {self.solver.name!r} is numpy (a call that asks for one is an error)"
-                 if not getattr(self.solver, "differentiable", True) else fast if fast is not None
-                 else f"autodiff through backend {self.solver.name!r}")
+        grads = fast if fast is not None else (
+            f"none: backend {self.solver.name!r} is numpy (a call that asks for one is an error)"
+            if not getattr(self.solver, "differentiable", True) else f"autodiff through backend {self.solver.name!r}")
         return f"{text}; gradients (where x, u_nominal, a run-time parameter or a residual's weight requires grad): {grads}"
 
     def _accelerated(self, x: Tensor, t: Tensor, u_nominal: Tensor | None, solve: bool) -> FilterResult | None:
@@ -219,30 +219,37 @@ class SafetyFilter:
     def _filter(self, x: Tensor, t: Tensor, u_nominal: Tensor | None) -> FilterResult:
         if self.wants_grad(x, u_nominal):
             result = self._accelerated_grad(x, t, u_nominal)
-            return result if result is not None else self._filter_autodiff(x, t, u_nominal)
+            if result is not None:
+                return result
+            self.check_differentiable(x, u_nominal)
+            return self._filter_autodiff(x, t, u_nominal)
         result = self._accelerated(x, t, u_nominal, solve=True)
         return result if result is not None else self._filter_autodiff(x, t, u_nominal)
 
     def wants_grad(self, x: Tensor, u_nominal: Tensor | None = None) -> bool:
         """Whether a call must keep the graph to ``u``: grad mode is on and ``x``, ``u_nominal``, a run-time
-        parameter or a residual's weight requires grad. Then the autodiff filter runs (the generated code has no
-        backward), and a backend without gradients (a numpy solver) is a `ConfigError`, not a silently detached
-        ``u``. A trained residual is frozen (`train_residuals`, `load_residuals`): it is a constant of the filter
-        until its owner unfreezes it (``model.requires_grad_(True)``)."""
+        parameter or a residual's weight requires grad. Then the compiled step's differentiable path runs (its
+        generated VJP and the fused QP's adjoint), else the autodiff filter, whose backend must be a torch one
+        (`check_differentiable`). A trained residual is frozen (`train_residuals`, `load_residuals`): it is a
+        constant of the filter until its owner unfreezes it (``model.requires_grad_(True)``)."""
         if not torch.is_grad_enabled():
             return False
-        trained = [i for i, res in enumerate(self.residuals)
-                   if res is not None and any(w.requires_grad for w in res.parameters())]
-        if not (trained or getattr(x, "requires_grad", False) or getattr(u_nominal, "requires_grad", False)
-                or (self._has_params and self._runtime.requires_grad())):
-            return False  # the common call, kept cheap: a few attribute reads
+        trained = any(res is not None and any(w.requires_grad for w in res.parameters()) for res in self.residuals)
+        return bool(trained or getattr(x, "requires_grad", False) or getattr(u_nominal, "requires_grad", False)
+                    or (self._has_params and self._runtime.requires_grad()))
+
+    def check_differentiable(self, x: Tensor, u_nominal: Tensor | None = None) -> None:
+        """A `ConfigError` naming what asked for a gradient where the autodiff filter's backend solves in numpy
+        (a numpy backend gives none: never a silently detached ``u``)."""
+        if getattr(self.solver, "differentiable", True):
+            return
         asked = [name for name, v in (("x", x), ("u_nominal", u_nominal)) if getattr(v, "requires_grad", False)]
-        asked += self._runtime.requiring_grad() + [f"residual {i}'s weights" for i in trained]
-        if not getattr(self.solver, "differentiable", True):
-            raise ConfigError(f"a gradient of u is asked for ({', '.join(asked)} requires grad), but backend "
-                              f"{self.solver.name!r} solves in numpy and gives none: use solver='active-set' or "
-                              "'closed-form' (torch, differentiable), or call under torch.no_grad()")
-        return True
+        asked += self._runtime.requiring_grad() + [f"residual {i}'s weights" for i, res in enumerate(self.residuals)
+                                                   if res is not None and any(w.requires_grad for w in res.parameters())]
+        raise ConfigError(f"a gradient of u is asked for ({', '.join(asked)} requires grad), but backend "
+                          f"{self.solver.name!r} solves in numpy and gives none here: use solver='active-set' or "
+                          "'closed-form' (torch, differentiable), or call under torch.no_grad() (where the QP is "
+                          "fused in the generated code, its adjoint gives the gradient whatever the backend)")
 
     def nominal(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None) -> Tensor:
         """``k``: the given ``u_nominal`` or the controller's, checked to be ``(B, m)``."""

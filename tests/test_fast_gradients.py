@@ -220,3 +220,23 @@ def test_gradcheck_and_float32_through_the_default_filter(dtype):
         xg = x.clone().requires_grad_(True)
         g64, = torch.autograd.grad(filt.filter(xg, t).u.sum(), xg)
         torch.testing.assert_close(g32.double(), g64, rtol=1e-3, atol=1e-4)
+
+
+def test_a_fused_qp_differentiates_whatever_the_backend_daqp_picked_by_auto():
+    pytest.importorskip("daqp")
+    centers = [(-1.2 + 0.6 * i, -1.0 + 0.7 * j) for i in range(5) for j in range(3)][:13]
+    filt = discs_filter(centers)  # 13 rows, 2 inputs and the box: too many active sets, auto picks daqp
+    assert filt.solver.name == "daqp"
+    assert "fused in generated code" in filt.describe() and "generated VJP (C)" in filt.describe()
+    system = filt.system
+    slow = SafetyFilter(system, filt.cbfs, filt.controller, solver="active-set", fast=False)
+    x, t = random_states(300, seed=8)
+    with torch.no_grad():
+        status = filt.filter(x, t).status
+    assert int((status != 0).sum()) >= 5 and int((status == 0).sum()) >= 100
+    grads = []
+    for f in (filt, slow):
+        xg = x.clone().requires_grad_(True)
+        grads.append(torch.autograd.grad(f.filter(xg, t).u.sum(), xg)[0])
+    scale = grads[1].abs().amax().clamp_min(1e-12)
+    assert float((grads[0] - grads[1]).abs().max() / scale) < 1e-8

@@ -29,7 +29,7 @@ import torch
 from torch import Tensor
 
 from ..chain import sample_states
-from ..qp import OPTIMAL
+from ..qp import OPTIMAL, QPProblem
 from .cbuild import BuildError, build, c_source
 from .program import C_PRELUDE, TraceError, emit_body
 from .step import exact_arity, remainders, step_function
@@ -394,6 +394,22 @@ def fused_u(out: Tensor, kernel: Kernel, rows: tuple[Tensor, ...], source: Safet
     u_nom, A, b, _ = rows
     box = [None if side is None else torch.tensor([float(v) for v in side], dtype=torch.float64)
            for side in (spec.lb, spec.ub)]
-    u = with_adjoint(u0, status, u_nom, A, b, *box,
-                     lambda i: source.solve(u_nom[i], A[i], b[i], x[i].detach()).u)
-    return u, status
+    relaxed_qp = torch_backend(source.solver)
+    bounds = source.system.bounds(x)
+
+    def relaxed(i: Tensor) -> Tensor:
+        lb, ub = (None, None) if bounds is None else (bounds[0].expand(len(i), spec.m), bounds[1].expand(len(i), spec.m))
+        return relaxed_qp(QPProblem(u_nom[i], A[i], b[i], lb, ub)).u
+
+    return with_adjoint(u0, status, u_nom, A, b, *box, relaxed), status
+
+
+def torch_backend(solver):
+    """``solver`` where it is differentiable (torch), else the ``active-set`` backend with its policy: the relaxed
+    states' gradient (their least-violation or slack solution is the same for every exact backend)."""
+    if getattr(solver, "differentiable", True):
+        return solver
+    from ..registry import make_solver
+
+    return make_solver("active-set", policy=getattr(solver, "policy", "least-violation"),
+                       slack_weight=getattr(solver, "slack_weight", 1e6))

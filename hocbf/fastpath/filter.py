@@ -35,7 +35,7 @@ from .program import TraceError
 from .explain import fix_for
 from .validate import disagreement
 from .step import remainders
-from .backward import VJP, build_vjp, differentiable_rows, fused_u
+from .backward import VJP, build_vjp, differentiable_rows, fused_u, torch_backend
 
 if TYPE_CHECKING:
     from ..residual import ResidualModel
@@ -280,7 +280,12 @@ class FastFilter:
         if params is not None:
             with RunTimeParams.of(self.source).applied(params):
                 return self.filter(x, t, u_nominal)
-        result = None if self.source.wants_grad(x, u_nominal) else self.run(x, t, u_nominal)
+        if self.source.wants_grad(x, u_nominal):
+            result = self.run_differentiable(x, t, u_nominal)
+            if result is None:
+                self.source.check_differentiable(x, u_nominal)
+        else:
+            result = self.run(x, t, u_nominal)
         return result if result is not None else self.source._filter_autodiff(x, t, u_nominal)
 
     def __call__(self, x: Tensor, t: Tensor, u_nominal: Tensor | None = None,
@@ -397,6 +402,8 @@ class FastFilter:
             return None
         if kernel is None or kernel.c is None:
             return None
+        if kernel.spec.qp is None and not getattr(self.source.solver, "differentiable", True):
+            return None  # a numpy backend solves the rows: no gradient (`check_differentiable` names it)
         if kernel.baked is not None and kernel.params.requires_grad():
             return None  # the parameters are constants of this kernel: no gradient from it
         vjp = self._vjp(kernel)
@@ -438,12 +445,14 @@ class FastFilter:
     def gradient_path(self) -> str | None:
         """How gradients run where the generated code runs (``None``: it does not)."""
         kernel = self._kernels.get(self.source.controller is None)
-        if kernel is None or kernel.c is None:
+        if kernel is None or kernel.c is None or (
+                kernel.spec.qp is None and not getattr(self.source.solver, "differentiable", True)):
             return None
         vjp = self._vjp(kernel)
         rows = "generated VJP (C)" if vjp.c is not None else f"VJP in torch ({vjp.why_torch})"
-        qp = ("the fused QP's adjoint on its active set (KKT; relaxed states: backend "
-              f"{self.source.solver.name!r}'s relaxed solve)" if kernel.spec.qp is not None
+        relaxed = torch_backend(self.source.solver).name
+        qp = (f"the fused QP's adjoint on its active set (KKT; relaxed states: backend {relaxed!r}'s relaxed "
+              "solve)" if kernel.spec.qp is not None
               else f"autodiff through backend {self.source.solver.name!r}")
         return f"rows: {rows}; QP: {qp}; a residual's weights: autodiff"
 
