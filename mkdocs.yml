@@ -35,6 +35,7 @@ nav:
   - The math: math.md
   - Learning the remainder: learning.md
   - Reinforcement learning: rl.md
+  - Differentiable filter: differentiable.md
   - Study files: studies.md
   - Results: results.md
   - Real plants: plants.md
