@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from catalogue import CATALOGUE  # noqa: E402
 
 from hocbf import SafetyFilter  # noqa: E402
+from hocbf.fastpath.backward import torch_backend  # noqa: E402
 
 
 def best(fn, repeat: int) -> float:
@@ -39,7 +40,9 @@ def best(fn, repeat: int) -> float:
 def measure(name: str, B: int, repeat: int) -> dict[str, object]:
     """One problem's row."""
     filt, states = CATALOGUE[name]()
-    slow = SafetyFilter(filt.system, filt.cbfs, filt.controller, filt.solver, filt.residuals, fast=False)
+    # the autodiff reference needs a torch backend (a numpy one, daqp, gives no gradient there)
+    slow = SafetyFilter(filt.system, filt.cbfs, filt.controller, torch_backend(filt.solver), filt.residuals,
+                        fast=False)
     x, t = states(B, seed=0)
     w = torch.randn(B, filt.system.control_dim, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
     with warnings.catch_warnings():
