@@ -10,7 +10,8 @@ The forward pass is the generated kernel itself (its ``u`` exact). The backward 
   (tight, multiplier 0) is left out: the one-sided gradient in which it stays inactive. Dependent active rows
   (a duplicate) keep the first of them, in the rows' order (rows, then box faces): finite, never NaN.
   A relaxed state (least violation or slack) gets the gradient of the relaxed problem, from the filter's
-  torch backend on its rows (the value stays the kernel's).
+  torch backend on its rows (the value stays the kernel's); one at a vertex of the box (every input on a face)
+  gets 0, its derivative, without that solve.
 * **The rows** ``(u_nom, A, b, h)`` as functions of the state ``x``, the remainders ``r``, the nominal input
   ``k`` and the run-time parameters ``p``: `torch.func.vjp` of the traced step (reverse mode over the jet's
   forward mode), traced once into straight-line code and compiled to C like the step (`build_vjp`), and
@@ -311,10 +312,23 @@ def with_adjoint(u0: Tensor, status: Tensor, k: Tensor, A: Tensor, b: Tensor, lb
     the adjoint on the optimal states, ``relaxed_solve(indices)``'s gradient (a differentiable solve of those
     states' relaxed QP) on the others; the values stay ``u0``'s."""
     u = AdjointQP.apply(u0, k, A, b, lb, ub)
-    relaxed = torch.nonzero(status != OPTIMAL).flatten()
-    if relaxed.numel():
-        solved = relaxed_solve(relaxed)
-        u = u.index_put((relaxed,), u0[relaxed].to(solved) + (solved - solved.detach()))
+    relaxed = status != OPTIMAL
+    if not bool(relaxed.any()):
+        return u
+    # a relaxed state whose u sits on a box face in every input is at a vertex of the box: it stays there under
+    # a small change of k, A, b (the gradient is 0), and needs no relaxed solve
+    on_face = torch.zeros_like(u0, dtype=torch.bool)
+    for side in (lb, ub):
+        if side is not None:
+            side = side.to(u0).expand_as(u0)
+            on_face |= torch.isfinite(side) & ((u0 - side).abs() <= TIGHT * (1 + side.abs()))
+    vertex = torch.nonzero(relaxed & on_face.all(1)).flatten()
+    if vertex.numel():
+        u = u.index_put((vertex,), u0[vertex])
+    moving = torch.nonzero(relaxed & ~on_face.all(1)).flatten()
+    if moving.numel():
+        solved = relaxed_solve(moving)
+        u = u.index_put((moving,), u0[moving].to(solved) + (solved - solved.detach()))
     return u
 
 
