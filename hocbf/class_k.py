@@ -62,12 +62,23 @@ class Cubic(ClassK):
 
 
 class Power(ClassK):
-    """``α(s) = sign(s)|s|^p`` with ``p >= 1`` (``p = 1`` linear, ``p = 3`` cubic)."""
+    """``α(s) = sign(s)|s|^p`` with ``p >= 1`` (``p = 1`` linear, ``p = 3`` cubic).
 
-    def __init__(self, p: float = 1.0) -> None:
-        if not p >= 1:
-            raise ConfigError(f"class-K power p must be >= 1 (locally Lipschitz), got {p}")
-        self.p = float(p)
+    A float tensor ``p`` (shape ``()``) is a run-time parameter of the filter, ``"<barrier>.alpha<j>.p"`` for
+    the chain's order ``j``: read at every call, set by `SafetyFilter.update`, and differentiable (``p >= 1`` is
+    checked on its value here)."""
+
+    def __init__(self, p: float | Tensor = 1.0) -> None:
+        value = float(p.detach()) if isinstance(p, Tensor) and p.dim() == 0 and p.is_floating_point() else p
+        if isinstance(value, Tensor) or not value >= 1:
+            what = f"a float tensor of shape {tuple(p.shape)}" if isinstance(value, Tensor) else value
+            raise ConfigError(f"class-K power p must be a number >= 1 (locally Lipschitz) or a 0-d float tensor, "
+                              f"got {what}")
+        if isinstance(p, Tensor):
+            self.p: float | Tensor = p
+            self.runtime_params = ("p",)
+        else:
+            self.p = float(p)
 
     def __call__(self, s: Tensor) -> Tensor:
         return torch.sign(s) * s.abs() ** self.p
@@ -77,12 +88,15 @@ class Power(ClassK):
             return self(s)
         coef = math.prod(self.p - i for i in range(k))
         e = self.p - k
-        base = s.abs() ** e if e > 0 else torch.ones_like(s)
+        if isinstance(e, Tensor):  # no branch on a run-time value: |s|^0 = 1 where e <= 0
+            base = s.abs() ** e.clamp(min=0.0)
+        else:
+            base = s.abs() ** e if e > 0 else torch.ones_like(s)
         sign = torch.sign(s) if k % 2 == 0 else torch.ones_like(s)
         return coef * base * sign
 
     def __repr__(self) -> str:
-        return f"Power(p={self.p:g})"
+        return f"Power(p={float(self.p):g})"
 
 
 class FunctionClassK(ClassK):
@@ -110,7 +124,8 @@ def check_class_k(alpha: ClassK, name: str = "alpha") -> None:
     NaN/inf, or not elementwise (the error names ``name``)."""
     s = torch.linspace(-10.0, 10.0, SAMPLES, dtype=torch.float64)  # the middle sample is exactly 0
     try:
-        v = alpha(s)
+        with torch.no_grad():  # a run-time parameter that requires grad (Power(p=tensor)) is only sampled here
+            v = alpha(s)
     except Exception as exc:  # a user function that fails on a plain tensor
         raise ConfigError(f"{name} = {alpha!r} failed on sample values s: {type(exc).__name__}: {exc}") from exc
     if not isinstance(v, Tensor) or tuple(v.shape) != tuple(s.shape):

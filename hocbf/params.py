@@ -95,7 +95,7 @@ class RunTimeParams:
         """The run-time parameters of a `SafetyFilter`'s barriers (with their chains' constants given as tensors,
         ``"<barrier>.c"`` / ``"<barrier>.K"``) and controller."""
         owners: list = [(cbf.barrier.name, cbf.barrier,
-                         [(key, cbf, attr) for key, attr in getattr(cbf, "tensor_constants", ())])
+                         [(key, cbf, attr) for key, attr in getattr(cbf, "tensor_constants", ())] + _class_k(cbf))
                         for cbf in source.cbfs]
         if source.controller is not None:
             owners.append((source.controller.name, source.controller))
@@ -210,6 +210,20 @@ class RunTimeParams:
         finally:
             for owner, attr, value in saved:
                 setattr(owner, attr, value)
+
+
+def _class_k(cbf: Any) -> list[tuple[str, Any, str]]:
+    """The run-time parameters of a chain's class-K functions (``Power(p=tensor)``): ``("alpha<j>.<attr>", α,
+    attr)`` for order ``j`` (``alpha<j>[<row>]`` for a vector barrier's per-row ones), each function once."""
+    found, seen = [], set()
+    for j, alpha in enumerate(getattr(cbf, "alphas", ()), start=1):
+        rows = alpha if isinstance(alpha, tuple) else (alpha,)
+        for i, a in enumerate(rows):
+            for attr in declared(a):
+                if (id(a), attr) not in seen:
+                    seen.add((id(a), attr))
+                    found.append((f"alpha{j}{f'[{i}]' if isinstance(alpha, tuple) else ''}.{attr}", a, attr))
+    return found
 
 
 def _current(owner: Any, attr: str, key: str) -> Tensor:

@@ -100,3 +100,31 @@ def test_constants_of_the_wrong_shape_are_named_errors():
     filt = SafetyFilter(system, [HOCBF(bar, system, c=torch.ones(2, dtype=torch.float64))], None)
     with pytest.raises(ShapeError, match="moving-circle.c"):
         filt.update({"moving-circle.c": (1.0, 2.0, 3.0)})
+
+
+def test_a_class_k_power_given_as_a_tensor_is_a_differentiable_run_time_parameter():
+    from hocbf import Power
+
+    system, bar, ctrl, x, t = setting()
+    p = torch.tensor(1.5, dtype=torch.float64, requires_grad=True)
+    filt = SafetyFilter(system, [HOCBF(bar, system, alphas=[Power(p), "linear"], c=[0.5, 0.1])], ctrl)
+    key = "moving-circle.alpha1.p"
+    assert key in filt.runtime_params() and "generated VJP (C)" in filt.describe()
+    grad, = torch.autograd.grad(filt(x, t).square().sum(), p)
+    with torch.no_grad():
+        hi = filt(x, t, params={key: 1.5 + EPS}).square().sum()
+        lo = filt(x, t, params={key: 1.5 - EPS}).square().sum()
+        traces = filt.compiled().traces
+        filt.update({key: 2.0})
+        moved = filt(x, t)
+        assert filt.compiled().traces == traces  # read from the kernel's input p, no retrace
+        want = SafetyFilter(system, [HOCBF(bar, system, alphas=[Power(2.0), "linear"], c=[0.5, 0.1])], ctrl,
+                            fast=False)(x, t)
+    fd = (hi - lo) / (2 * EPS)
+    assert abs(float(fd)) > 1.0
+    torch.testing.assert_close(grad, fd, rtol=1e-6, atol=0.0)
+    torch.testing.assert_close(moved, want, rtol=0, atol=1e-12)
+    with pytest.raises(ConfigError, match="class-K power p must be a number >= 1"):
+        Power(torch.tensor([1.0, 2.0], dtype=torch.float64))
+    with pytest.raises(ConfigError, match="class-K power p must be a number >= 1"):
+        Power(torch.tensor(0.5, dtype=torch.float64))
