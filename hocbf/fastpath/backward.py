@@ -191,7 +191,8 @@ def _disagreement(source: SafetyFilter, kernel: Kernel, vjp: VJP) -> str | None:
         return None
     got = vjp(values, cot)
     for name in vjp.wrt:
-        err = relative_error(got[name].reshape(B if name != "p" else 1, -1), want[name].reshape(B if name != "p" else 1, -1))
+        rows = 1 if name == "p" else B
+        err = relative_error(got[name].reshape(rows, -1), want[name].reshape(rows, -1))
         if not err <= VALIDATION_TOL:
             return f"its generated VJP's gradient for {name} differs from autograd's by {err:.3g} on sample states"
     return None
@@ -258,9 +259,10 @@ def adjoint_kernel(m: int, q: int):
         f"#define HOCBF_ADJ_MAXQ {q}", f"#define HOCBF_ADJ_MAXM {m}", f"#define HOCBF_ADJ_TIGHT {TIGHT!r}",
         f"#define HOCBF_ADJ_ACTIVE {ACTIVE!r}", f"#define HOCBF_ADJ_DEP {DEP!r}",
         c_source("adjoint.c"),
-        "int64_t hocbf_adjoint(int64_t B, const double* restrict u, const double* restrict k, const double* restrict A,",
-        "                      const double* restrict b, const double* restrict lb, const double* restrict ub,",
-        "                      const double* restrict v, double* restrict gk, double* restrict gA, double* restrict gb) {",
+        "int64_t hocbf_adjoint(int64_t B, const double* restrict u, const double* restrict k,",
+        "                      const double* restrict A, const double* restrict b, const double* restrict lb,",
+        "                      const double* restrict ub, const double* restrict v, double* restrict gk,",
+        "                      double* restrict gA, double* restrict gb) {",
         "    for (int64_t i = 0; i < B; ++i)",
         f"        hocbf_qp_adjoint({m}, {q}, u + i * {m}, k + i * {m}, A + i * {q * m}, b + i * {q}, lb + i * {m},",
         f"                         ub + i * {m}, v + i * {m}, gk + i * {m}, gA + i * {q * m}, gb + i * {q});",
@@ -412,7 +414,8 @@ def fused_u(out: Tensor, kernel: Kernel, rows: tuple[Tensor, ...], source: Safet
     bounds = source.system.bounds(x)
 
     def relaxed(i: Tensor) -> Tensor:
-        lb, ub = (None, None) if bounds is None else (bounds[0].expand(len(i), spec.m), bounds[1].expand(len(i), spec.m))
+        shape = (len(i), spec.m)
+        lb, ub = (None, None) if bounds is None else (bounds[0].expand(shape), bounds[1].expand(shape))
         return relaxed_qp(QPProblem(u_nom[i], A[i], b[i], lb, ub)).u
 
     return with_adjoint(u0, status, u_nom, A, b, *box, relaxed), status
