@@ -234,9 +234,13 @@ class SafetyFilter:
         constant of the filter until its owner unfreezes it (``model.requires_grad_(True)``)."""
         if not torch.is_grad_enabled():
             return False
-        trained = any(res is not None and any(w.requires_grad for w in res.parameters()) for res in self.residuals)
-        return bool(trained or getattr(x, "requires_grad", False) or getattr(u_nominal, "requires_grad", False)
-                    or (self._has_params and self._runtime.requires_grad()))
+        return bool(self.trained_residuals() or getattr(x, "requires_grad", False)
+                    or getattr(u_nominal, "requires_grad", False) or (self._has_params and self._runtime.requires_grad()))
+
+    def trained_residuals(self) -> list[int]:
+        """The indices of the residuals whose weights require grad (a trained one is frozen: none)."""
+        return [i for i, res in enumerate(self.residuals)
+                if res is not None and any(w.requires_grad for w in res.parameters())]
 
     def check_differentiable(self, x: Tensor, u_nominal: Tensor | None = None) -> None:
         """A `ConfigError` naming what asked for a gradient where the autodiff filter's backend solves in numpy
@@ -244,8 +248,7 @@ class SafetyFilter:
         if getattr(self.solver, "differentiable", True):
             return
         asked = [name for name, v in (("x", x), ("u_nominal", u_nominal)) if getattr(v, "requires_grad", False)]
-        asked += self._runtime.requiring_grad() + [f"residual {i}'s weights" for i, res in enumerate(self.residuals)
-                                                   if res is not None and any(w.requires_grad for w in res.parameters())]
+        asked += self._runtime.requiring_grad() + [f"residual {i}'s weights" for i in self.trained_residuals()]
         raise ConfigError(f"a gradient of u is asked for ({', '.join(asked)} requires grad), but backend "
                           f"{self.solver.name!r} solves in numpy and gives none here: use solver='active-set' or "
                           "'closed-form' (torch, differentiable), or call under torch.no_grad() (where the QP is "

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import TYPE_CHECKING, Any
@@ -106,20 +107,20 @@ def build_vjp(source: SafetyFilter, kernel: Kernel) -> VJP:
     wrt = tuple(name for name in WRT if name in inputs)
     params = RunTimeParams.of(source) if "p" in inputs else None
     q, m = spec.q, spec.m
+    in_torch = step_function(source, list(inputs), params)  # the batched step, for the check and the fallback
     why = None
     for functional in ((False,) if params is not None else (False, True)):
-        step = step_function(source, list(inputs), params, functional)
         try:
-            fn = _compiled_vjp(step, inputs, wrt, q, m)
+            fn = _compiled_vjp(step_function(source, list(inputs), params, functional), inputs, wrt, q, m)
         except (TraceError, BuildError) as exc:
             why = f"its VJP does not trace ({exc})"
             continue
-        vjp = VJP(inputs, wrt, fn, step_function(source, list(inputs), params), q, m)
+        vjp = VJP(inputs, wrt, fn, in_torch, q, m)
         problem = _disagreement(source, kernel, vjp)
         if problem is None:
             return vjp
         why = problem
-    return VJP(inputs, wrt, None, step_function(source, list(inputs), params), q, m, why)
+    return VJP(inputs, wrt, None, in_torch, q, m, why)
 
 
 def _compiled_vjp(step, inputs: dict[str, int], wrt: tuple[str, ...], q: int, m: int):
@@ -340,7 +341,7 @@ class Rows(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, plan: Plan, x: Tensor, r: Tensor | None, k: Tensor | None, p: Tensor | None):  # type: ignore[override]
-        out = plan.execute()
+        out = plan.execute()  # a fresh buffer: autograd keeps it
         if out is None:
             raise _NonFinite()
         plan.out = out
@@ -370,17 +371,10 @@ class Plan:
     kernel: Kernel
     vjp: VJP
     values: dict[str, Tensor]
-    arguments: list[Tensor]
+    #: the kernel's output rows ``(B, width)`` on a fresh buffer, ``None`` on a non-finite row
+    execute: Callable[[], Tensor | None]
     wants: dict[str, bool]
     out: Tensor | None = None
-
-    def execute(self) -> Tensor | None:
-        """The kernel's output rows ``(B, width)`` on a fresh buffer (autograd keeps it)."""
-        x, t = self.values["x"].contiguous(), self.values["t"].contiguous()
-        out = torch.empty(x.shape[0], self.kernel.width, dtype=torch.float64)
-        code = self.kernel.c(x.shape[0], x.data_ptr(), t.data_ptr(), *[a.data_ptr() for a in self.arguments],
-                             out.data_ptr())
-        return None if code >= 0 else out
 
     def cotangent_shapes(self) -> list[tuple[int, ...]]:
         B, q, m = self.values["x"].shape[0], self.kernel.spec.q, self.kernel.spec.m
@@ -388,11 +382,11 @@ class Plan:
 
 
 def differentiable_rows(kernel: Kernel, vjp: VJP, values: dict[str, Tensor], graph: dict[str, Tensor],
-                        arguments: list[Tensor]) -> tuple[tuple[Tensor, ...], Tensor] | None:
-    """``(u_nom, A, b, h)`` with their graph to ``graph``'s tensors, and the kernel's output rows
-    (``None``: a non-finite row)."""
+                        execute: Callable[[], Tensor | None]) -> tuple[tuple[Tensor, ...], Tensor] | None:
+    """``(u_nom, A, b, h)`` with their graph to ``graph``'s tensors, and the kernel's output rows from
+    ``execute()`` (``None``: a non-finite row)."""
     wants = {name: name in graph and graph[name].requires_grad for name in WRT}
-    plan = Plan(kernel, vjp, values, arguments, wants)
+    plan = Plan(kernel, vjp, values, execute, wants)
     try:
         rows = Rows.apply(plan, graph.get("x", values["x"]), graph.get("r"), graph.get("k"), graph.get("p"))
     except _NonFinite:
@@ -400,8 +394,7 @@ def differentiable_rows(kernel: Kernel, vjp: VJP, values: dict[str, Tensor], gra
     return rows, plan.out  # type: ignore[return-value]
 
 
-def fused_u(out: Tensor, kernel: Kernel, rows: tuple[Tensor, ...], source: SafetyFilter, x: Tensor
-            ) -> tuple[Tensor, Tensor]:
+def fused_u(out: Tensor, kernel: Kernel, rows: tuple[Tensor, ...], source: SafetyFilter) -> tuple[Tensor, Tensor]:
     """The fused QP's ``u: (B, m)`` with its graph to the rows, and the statuses ``(B,)``: the adjoint on the
     optimal states, the torch backend's relaxed solve's gradient on the relaxed ones (values: the kernel's)."""
     off, spec = kernel.offsets, kernel.spec
@@ -411,11 +404,9 @@ def fused_u(out: Tensor, kernel: Kernel, rows: tuple[Tensor, ...], source: Safet
     box = [None if side is None else torch.tensor([float(v) for v in side], dtype=torch.float64)
            for side in (spec.lb, spec.ub)]
     relaxed_qp = torch_backend(source.solver)
-    bounds = source.system.bounds(x)
 
     def relaxed(i: Tensor) -> Tensor:
-        shape = (len(i), spec.m)
-        lb, ub = (None, None) if bounds is None else (bounds[0].expand(shape), bounds[1].expand(shape))
+        lb, ub = (None if side is None else side.expand(len(i), spec.m) for side in box)
         return relaxed_qp(QPProblem(u_nom[i], A[i], b[i], lb, ub)).u
 
     return with_adjoint(u0, status, u_nom, A, b, *box, relaxed), status

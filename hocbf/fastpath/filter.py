@@ -328,10 +328,12 @@ class FastFilter:
         """The same fast filter with other residuals."""
         return FastFilter(self.source.with_residuals(residuals), self.qp_mode, self.backend, self.validate)
 
-    def _eligible(self, x: Tensor, t: Tensor) -> bool:
+    def _eligible(self, x: Tensor, t: Tensor, graph: bool = False) -> bool:
+        """Whether the kernel takes ``x, t`` (float64 on the CPU, of the system's shape); ``graph``: a call that
+        keeps the graph (`run_differentiable`), else ``x`` must not require grad."""
         return (x.dtype is torch.float64 and x.is_cpu and x.dim() == 2 and t.dim() == 1
                 and x.shape[1] == self.source.system.state_dim and t.shape[0] == x.shape[0]
-                and not x.requires_grad)
+                and (graph or not x.requires_grad))
 
     def _remainders(self, x: Tensor, t: Tensor) -> Tensor | None:
         """The residuals' outputs packed per state (`remainders`), without a graph."""
@@ -387,9 +389,14 @@ class FastFilter:
         """`run` with the graph kept from ``u`` (and the rows) to ``x``, ``u_nominal`` and the run-time parameters
         (`backward`: the generated VJP and the QP's adjoint), or ``None`` where the autodiff filter must run: no C
         kernel, not float64 on the CPU, a residual's weights or a parameter traced as a constant asked for."""
-        if self.backend != "c" or not self._differentiable_input(x, t, u_nominal):
+        if self.backend != "c" or not (isinstance(x, Tensor) and isinstance(t, Tensor)):
             return None
-        if any(res is not None and any(w.requires_grad for w in res.parameters()) for res in self.source.residuals):
+        if not self._eligible(x, t, graph=True):
+            return None
+        if u_nominal is not None and not (isinstance(u_nominal, Tensor) and u_nominal.dtype is torch.float64
+                                          and u_nominal.is_cpu):
+            return None
+        if self.source.trained_residuals():
             return None
         given = u_nominal is not None or self.source.controller is None
         if given and u_nominal is None:
@@ -417,24 +424,18 @@ class FastFilter:
             graph["p"] = kernel.params.graph_vector()
         values.update({name: v.detach().contiguous() for name, v in graph.items() if name != "x"})
         arguments = [kernel.weights if name == "w" else values[name] for name in kernel.arguments[2:]]
-        made = differentiable_rows(kernel, vjp, values, graph, arguments)
+        made = differentiable_rows(kernel, vjp, values, graph,
+                                   lambda: self._execute(kernel, values["x"], t, arguments))
         if made is None:
             return None  # a non-finite row: the autodiff filter names the state
         (u_nom, A, b, h), out = made
         if kernel.spec.qp is None:
             result = self.source.solve(u_nom, A, b, x)
             return FilterResult(result.u, u_nom, result.status, A, b, h, result.violation)
-        u, status = fused_u(out, kernel, (u_nom, A, b, h), self.source, x)
+        u, status = fused_u(out, kernel, (u_nom, A, b, h), self.source)
         if bool((status != 0).any()) and getattr(self.source.solver, "policy", "slack") == "raise":
             raise_if_infeasible(status, x.shape[0])
         return FilterResult(u, u_nom, status, A, b, h, out[:, kernel.offsets["slack"]:kernel.width])
-
-    def _differentiable_input(self, x: Tensor, t: Tensor, u_nominal: Tensor | None) -> bool:
-        n = self.source.system.state_dim
-        ok = (isinstance(x, Tensor) and isinstance(t, Tensor) and x.dtype is torch.float64 and x.is_cpu
-              and x.dim() == 2 and x.shape[1] == n and t.dim() == 1 and t.shape[0] == x.shape[0])
-        return ok and (u_nominal is None or (isinstance(u_nominal, Tensor) and u_nominal.dtype is torch.float64
-                                             and u_nominal.is_cpu))
 
     def _vjp(self, kernel: Kernel) -> VJP:
         """``kernel``'s rows' VJP (`backward.build_vjp`), built on the first differentiable call."""

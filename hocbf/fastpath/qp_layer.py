@@ -38,7 +38,7 @@ def qp_layer(k: Tensor, A: Tensor, b: Tensor, lb: Tensor | None = None, ub: Tens
         box.append(side.detach().to(torch.float64).expand(B, m))
     from ..registry import make_solver
 
-    torch_qp = make_solver("active-set")
+    torch_qp = make_solver("active-set")  # off the CPU, beyond the dense QP's sizes, and the relaxed states
     full = [torch.full((B, m), s * torch.inf, dtype=torch.float64) if v is None else v for v, s in zip(box, (-1, 1))]
     if k.device.type != "cpu" or m > dense_qp.MAXM or q > dense_qp.MAXQ:
         return torch_qp(QPProblem(k, A, b, *(None if v is None else v.to(k) for v in box))).u
