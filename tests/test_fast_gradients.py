@@ -244,3 +244,21 @@ def test_a_fused_qp_differentiates_whatever_the_backend_daqp_picked_by_auto():
         grads.append(torch.autograd.grad(f.filter(xg, t).u.sum(), xg)[0])
     scale = grads[1].abs().amax().clamp_min(1e-12)
     assert float((grads[0] - grads[1]).abs().max() / scale) < 1e-8
+
+
+def test_relaxed_states_with_one_input_on_a_face_move_with_the_state_and_vertices_do_not():
+    filt = discs_filter([(0.0, 0.0), (0.8, 0.1), (-0.3, 0.9)])
+    x, t = random_states(4000, seed=9)
+    with torch.no_grad():
+        res = filt.filter(x, t)
+    on_face = (res.u.abs() - 1.0).abs() <= 1e-12
+    relaxed = res.status != 0
+    one = relaxed & (on_face.sum(1) == 1) & (res.u.abs() < 0.99).any(1)
+    vertex = relaxed & on_face.all(1)
+    assert int(one.sum()) >= 10 and int(vertex.sum()) >= 10
+    for pick, moves in ((one, True), (vertex, False)):
+        xs, ts = x[pick][:20], t[pick][:20]
+        jac, fd, same = jacobian_and_fd(filt, xs, ts)
+        assert int(same.sum()) >= 10
+        torch.testing.assert_close(jac[same], fd[same], rtol=1e-6, atol=1e-6 * float(fd.abs().max().clamp_min(1.0)))
+        assert (float(fd[same].abs().max()) > 1e-2) is moves  # a face's free input moves; a vertex stays
