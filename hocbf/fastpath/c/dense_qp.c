@@ -11,9 +11,10 @@
 #define HOCBF_QP_DEP 1e-18
 
 /* fmax and fmin with their NaN rule (a NaN argument loses to a number), inlined: libm's are calls through
-   the PLT, 18% of a 20-row QP's time */
-static inline double hocbf_fmax(double a, double b) { return (b > a || a != a) ? b : a; }
-static inline double hocbf_fmin(double a, double b) { return (b < a || a != a) ? b : a; }
+   the PLT, 18% of a 20-row QP's time. Written as a select on the first argument's NaN so that gcc emits
+   maxsd/minsd and a blend, not a branch: `(b > a || a != a) ? b : a` cost 20% more on a 26-row QP */
+static inline double hocbf_fmax(double a, double b) { double c = b > a ? b : a; return a != a ? b : c; }
+static inline double hocbf_fmin(double a, double b) { double c = b < a ? b : a; return a != a ? b : c; }
 
 /* the part h = Qᵀc of c in the span of the orthonormal rows Q[0..na) and the rest z (twice, for
    orthogonality to rounding) */
@@ -47,6 +48,7 @@ static int hocbf_gi(int n, int nc, const double *C, const double *d, const doubl
                     const int *W0, int n0) {
     double Q[HOCBF_QP_MAXN][HOCBF_QP_MAXN], R[HOCBF_QP_MAXN][HOCBF_QP_MAXN];
     double lam[HOCBF_QP_MAXN], h[HOCBF_QP_MAXN], z[HOCBF_QP_MAXN], r[HOCBF_QP_MAXN], norm[HOCBF_QP_MAXC];
+    double inv[HOCBF_QP_MAXC];  /* 1 / norm, 0 for a zero row: the scans multiply */
     int W[HOCBF_QP_MAXN], in[HOCBF_QP_MAXC], na = 0;
     double scale = 1.0;
     for (int i = 0; i < n; ++i) { x[i] = x0[i]; scale = hocbf_fmax(scale, fabs(x0[i])); }
@@ -54,8 +56,9 @@ static int hocbf_gi(int n, int nc, const double *C, const double *d, const doubl
         double s = 0.0;
         for (int i = 0; i < n; ++i) s += C[j * n + i] * C[j * n + i];
         norm[j] = sqrt(s);
+        inv[j] = norm[j] > 0 ? 1.0 / norm[j] : 0.0;
         in[j] = 0;
-        if (norm[j] > 0) scale = hocbf_fmax(scale, fabs(d[j]) / norm[j]);
+        scale = hocbf_fmax(scale, fabs(d[j]) * inv[j]);
     }
     double tol = HOCBF_QP_TOL * scale;
     for (int j = 0; j < nc; ++j)
@@ -118,7 +121,7 @@ static int hocbf_gi(int n, int nc, const double *C, const double *d, const doubl
             if (in[j] || norm[j] == 0) continue;
             double s = -d[j];
             for (int i = 0; i < n; ++i) s += C[j * n + i] * x[i];
-            s /= norm[j];
+            s *= inv[j];
             if (s < worst) { worst = s; p = j; }
         }
         if (p < 0) return 0;
@@ -334,7 +337,9 @@ static int hocbf_box_infeasible(int m, int q, const double *A, const double *b, 
     for (int j = 0; j < q; ++j) {
         double best = 0.0, size = fabs(b[j]);
         for (int i = 0; i < m; ++i) {
-            double a = A[j * m + i], v = a > 0 ? a * ub[i] : a < 0 ? a * lb[i] : 0.0;
+            /* max(a·lb, a·ub) without a branch on the sign of a (unpredictable); 0 for a = 0 (0·inf is NaN) */
+            double a = A[j * m + i], hi = a * ub[i], lo = a * lb[i], v = hi > lo ? hi : lo;
+            v = (a > 0 || a < 0) ? v : 0.0;
             best += v;
             size += fabs(v);
         }
