@@ -29,13 +29,17 @@ def problems(draw, infeasible: bool = False):
     k, b = vec(m), vec(q)
     A = np.stack([vec(m) for _ in range(q)])
     for j in range(q):
-        kind = draw(st.sampled_from(["random"] * 4 + ["zero", "duplicate", "parallel"]))
+        kind = draw(st.sampled_from(["random"] * 4 + ["zero", "duplicate", "parallel", "singleton"]))
         i = draw(st.integers(0, q - 1))
         if kind == "zero":
             A[j] = 0.0
             b[j] = -abs(b[j])  # 0 >= b <= 0: redundant
         elif kind == "duplicate":
             A[j], b[j] = A[i], b[i]
+        elif kind == "singleton":  # a bound on one input: presolved into the box
+            at, a = draw(st.integers(0, m - 1)), A[j, draw(st.integers(0, m - 1))]
+            A[j] = 0.0
+            A[j, at] = a if a != 0 else draw(st.sampled_from([-2.0, -1.0, 0.5, 1.0]))
         elif kind == "parallel":
             c = draw(st.sampled_from([0.5, 2.0, -1.0, -3.0]))
             A[j], b[j] = c * A[i], c * b[i] - (abs(c) * draw(st.floats(0.0, 1.0)) if c < 0 else 0.0)
@@ -101,6 +105,27 @@ def test_policies_slack_and_raise_in_c(prob):
     res = ActiveSetQP(policy="slack")(QPProblem(*(torch.as_tensor(a) for a in (k, A, b, lb, ub))))
     assert status[0] == RELAXED
     np.testing.assert_allclose(u, res.u.numpy(), atol=1e-6)
+
+
+def test_rows_bounding_one_input_are_bounds():
+    """Joint limits: every row bounds one input, so u is k clamped to the tightened box; two rows that
+    contradict each other (u_0 >= 1 and u_0 <= -1 from rows scaled by 4 and 0.5) leave the box empty:
+    relaxed to the least row-normalized violation, u_0 = 0 halfway."""
+    A = np.array([[2.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.5, 0.0], [0.0, 0.0, -3.0], [0.0, 0.0, 1.0]])
+    b = np.array([1.0, -2.0, -0.25, -1.5, -4.0])  # 0.5 <= u_0 <= 2, u_1 >= -0.5, u_2 <= 0.5 (and >= -4)
+    lb, ub = np.full(3, -1.0), np.array([1.5, 1.0, 1.0])
+    for k in ([0.0, -2.0, 2.0], [3.0, 0.3, -5.0], [1.0, 0.0, 0.0]):
+        k = np.array(k)
+        u, status, viol = dense_qp.solve(k[None], A[None], b[None], lb[None], ub[None])
+        assert status[0] == OPTIMAL and (viol == 0).all()
+        np.testing.assert_array_equal(u[0], np.clip(k, [0.5, -0.5, -1.0], [1.5, 1.0, 0.5]))
+        np.testing.assert_allclose(u[0], quadprog_solve(k, A, b, lb, ub), atol=1e-12)
+    A2, b2 = np.array([[4.0, 0.0], [-0.5, 0.0], [0.0, 1.0]]), np.array([4.0, 0.5, 0.25])
+    u, status, viol = dense_qp.solve(np.array([[0.7, 0.0]]), A2[None], b2[None], -np.full((1, 2), 3.0),
+                                     np.full((1, 2), 3.0))
+    assert status[0] == RELAXED
+    np.testing.assert_allclose(u[0], [0.0, 0.25], atol=1e-7)
+    np.testing.assert_allclose(viol[0], [4.0, 0.5, 0.0], atol=1e-6)
 
 
 def test_dense_qp_batch_equals_one_by_one_and_refuses_too_many_rows():

@@ -167,31 +167,58 @@ static int hocbf_gi(int n, int nc, const double *C, const double *d, const doubl
     return 3;
 }
 
-/* the hard QP in u (n = m): the rows, then the finite faces of the box */
 /* the hard QP in u (n = m): the rows, then the finite faces of the box; ``V, bs`` (or 0): the rows
-   and box faces to start active (stage 1's violated rows and bounds, for stage 2) */
+   and box faces to start active (stage 1's violated rows and bounds, for stage 2).
+   Presolve (as QP solvers do with singleton rows): a row with one nonzero entry, a_i u_i >= b, is a bound on
+   u_i; those rows tighten the box and leave the active-set iteration (joint and input limits, a box barrier
+   on a fully actuated point: often every row). Where the tightened box is empty, every row stays a row and
+   Goldfarb–Idnani proves the infeasibility as before. */
 static int hocbf_dense_hard(int m, int q, const double *k, const double *A, const double *b,
                             const double *lb, const double *ub, double *u, const int *V, const signed char *bs) {
     double C[(HOCBF_QP_MAXQ + 2 * HOCBF_QP_MAXM) * HOCBF_QP_MAXM], d[HOCBF_QP_MAXQ + 2 * HOCBF_QP_MAXM];
-    int W0[HOCBF_QP_MAXQ + 2 * HOCBF_QP_MAXM] = {0}, n0 = 0, nc = 0;  /* zeroed: gcc cannot see n0 guards it */
-    for (int j = 0; j < q; ++j, ++nc) {
+    double lo[HOCBF_QP_MAXM], hi[HOCBF_QP_MAXM];
+    int W0[HOCBF_QP_MAXQ + 2 * HOCBF_QP_MAXM], n0 = 0, nc = 0, single[HOCBF_QP_MAXQ], row[HOCBF_QP_MAXQ];
+    W0[0] = 0;  /* gcc cannot see that n0 guards W0 */
+    for (int i = 0; i < m; ++i) { lo[i] = lb[i]; hi[i] = ub[i]; }
+    for (int j = 0; j < q; ++j) {
+        int nz = 0, at = 0;
+        for (int i = 0; i < m; ++i)
+            if (A[j * m + i] != 0) { ++nz; at = i; }
+        single[j] = -1;
+        if (nz != 1) continue;
+        double a = A[j * m + at], bound = b[j] / a;
+        if (!isfinite(bound)) continue;  /* NaN b, or a tiny a: left to the iteration */
+        single[j] = at;
+        if (a > 0) lo[at] = hocbf_fmax(lo[at], bound);
+        else hi[at] = hocbf_fmin(hi[at], bound);
+    }
+    int empty = 0;
+    for (int i = 0; i < m; ++i) empty |= !(lo[i] <= hi[i]);
+    for (int j = 0; j < q; ++j) {
+        if (single[j] >= 0 && !empty) continue;
         for (int i = 0; i < m; ++i) C[nc * m + i] = A[j * m + i];
         d[nc] = b[j];
+        row[j] = nc++;
     }
-    for (int i = 0; i < m; ++i) {  /* the bounds first: a row parallel to one is then skipped as dependent */
-        if (isfinite(lb[i])) {
+    const double *L = empty ? lb : lo, *U = empty ? ub : hi;
+    if (nc == 0 && !empty) {  /* a box alone: the minimiser is k clamped to it */
+        for (int i = 0; i < m; ++i) u[i] = hocbf_fmin(hocbf_fmax(k[i], L[i]), U[i]);
+        return 0;
+    }
+    for (int i = 0; i < m; ++i) {  /* the bounds start first: a row parallel to one is then skipped as dependent */
+        if (isfinite(L[i])) {
             if (bs && bs[i] < 0) W0[n0++] = nc;
             for (int c = 0; c < m; ++c) C[nc * m + c] = c == i;
-            d[nc++] = lb[i];
+            d[nc++] = L[i];
         }
-        if (isfinite(ub[i])) {
+        if (isfinite(U[i])) {
             if (bs && bs[i] > 0) W0[n0++] = nc;
             for (int c = 0; c < m; ++c) C[nc * m + c] = -(c == i);
-            d[nc++] = -ub[i];
+            d[nc++] = -U[i];
         }
     }
     for (int j = 0; j < q && V; ++j)
-        if (V[j]) W0[n0++] = j;
+        if (V[j] && (single[j] < 0 || empty)) W0[n0++] = row[j];
     return hocbf_gi(m, nc, C, d, k, u, W0, n0);
 }
 
