@@ -339,6 +339,32 @@ def test_tracer_matches_torch_on_many_ops():
     torch.testing.assert_close(got, want, atol=1e-12, rtol=1e-12)
 
 
+def test_a_repeated_divisor_is_inverted_once():
+    """``x/r``, ``ẋ/r`` and ``(x·ẋ)/r`` share one ``1/r`` (the chain rule of a norm); a lone divisor stays a
+    division; the values are those of torch to an ulp or two, with IEEE infinities where ``r = 0``."""
+    def normed(x, t):
+        r = x.norm(dim=1)
+        return (torch.stack([x[:, 0] / r, x[:, 1] / r, (x[:, 0] * x[:, 1]) / r, x[:, 2] / (1.0 + x[:, 0] ** 2)], 1),)
+
+    traced = trace(normed, {"x": 3, "t": 0}, ["y"])
+    from hocbf.fastpath.program import PY_NAMESPACE, emit_body
+
+    lines, exprs = emit_body(traced.program, traced.outputs["y"], "c", lambda name, j: f"{name}[{j}]")
+    source = "\n".join(lines)
+    assert source.count("(1.0 / ") == 1 and source.count(" / ") == 2  # the inverse, and the lone division
+    lines, exprs = emit_body(traced.program, traced.outputs["y"], "py", lambda name, j: f"{name}{j}")
+    ns = dict(PY_NAMESPACE)
+    exec("def k(x0, x1, x2):\n    " + "\n    ".join(lines) + f"\n    return ({', '.join(exprs)},)", ns)
+    x, _ = states(3, 200, 4)
+    got = torch.tensor([ns["k"](*row) for row in x.tolist()], dtype=torch.float64)
+    torch.testing.assert_close(got, normed(x, None)[0], atol=0, rtol=5e-16)  # two ulps
+    import numpy as np  # the IEEE cases of a product by the inverse are the division's
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = np.array([0.0, -0.0, np.inf, 2.0])
+        a = np.array([1.0, 1.0, 1.0, np.inf])
+        np.testing.assert_array_equal(a * (1.0 / r), a / r)
+
+
 def test_kernel_cache_on_disk(unicycle, circle, tmp_path, monkeypatch):
     from hocbf.fastpath import cbuild
 

@@ -305,14 +305,32 @@ def _fmt(a: Scalar, names: dict[int, str], lang: str) -> str:
 
 def emit_body(program: Program, outputs: Sequence[Scalar], lang: str, load: Callable[[str, int], str],
               prefix: str = "v") -> tuple[list[str], list[str]]:
-    """Lines computing the live statements, and the expressions of ``outputs`` (``lang``: ``"c"``/``"py"``)."""
+    """Lines computing the live statements, and the expressions of ``outputs`` (``lang``: ``"c"``/``"py"``).
+
+    A variable that divides two or more statements is inverted once, and those divide by multiplying: the chain
+    rule divides by a norm again and again (``x/r``, ``ẋ/r``, ``(x·ẋ)/r``…), and a division costs several
+    multiplications. ``a·(1/d)`` is within an ulp of ``a/d``, with the same infinities and NaNs."""
     names: dict[int, str] = {}
     lines = []
-    for k in program.live(outputs):
+    live = program.live(outputs)
+    divides: dict[int, int] = {}
+    for k in live:
+        op, args = program.stmts[k]
+        if op == "div" and isinstance(args[1], Var):
+            divides[args[1].k] = divides.get(args[1].k, 0) + 1
+    inverted: set[int] = set()
+    for k in live:
         op, args = program.stmts[k]
         name = names[k] = f"{prefix}{k}"
         if op == "in":
             expr = load(*args)  # type: ignore[arg-type]
+        elif op == "div" and isinstance(args[1], Var) and divides[args[1].k] > 1:
+            d = args[1].k
+            if d not in inverted:
+                inverted.add(d)
+                lines.append(f"const double {names[d]}_inv = (1.0 / {names[d]});" if lang == "c"
+                             else f"{names[d]}_inv = 1.0 / {names[d]}")
+            expr = f"({_fmt(args[0], names, lang)} * {names[d]}_inv)"
         else:
             template = OPS[op][2 if lang == "c" else 3]
             expr = template.format(*(_fmt(a, names, lang) for a in args))
