@@ -7,7 +7,7 @@ import pytest
 from reference_qp import slack_solve, solve
 
 from hocbf.fastpath import dense_qp
-from hocbf.fastpath.certificate import CERTIFICATE_TOL, residual_one
+from hocbf.fastpath.certificate import CERTIFICATE_TOL, nnls, residual_one
 from hocbf.qp import OPTIMAL
 
 SCALES = (1e-6, 1e-3, 1.0, 1e3, 1e6)
@@ -111,3 +111,24 @@ def test_a_fused_qp_off_its_optimum_is_refused(monkeypatch):
     with pytest.warns(FastPathWarning, match="optimality certificate"):
         filt.filter(x, t)
     assert path_taken(filt).startswith("autodiff")
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_nnls_reaches_scipys_least_residual(seed):
+    """The certificate's own NNLS (it spares the import of scipy.optimize) against scipy's, on small problems in
+    units 1e-6..1e6, with duplicate and zero columns and zero right-hand sides."""
+    from scipy.optimize import nnls as scipy_nnls
+
+    rng = np.random.default_rng(seed)
+    for _ in range(500):
+        m, a = int(rng.integers(1, 8)), int(rng.integers(1, 12))
+        M = rng.normal(size=(m, a)) * 10.0 ** rng.uniform(-6, 6)
+        if rng.random() < 0.3:
+            M[:, rng.integers(0, a)] = M[:, 0]
+        if rng.random() < 0.2:
+            M[:, rng.integers(0, a)] = 0.0
+        d = rng.normal(size=m) * 10.0 ** rng.uniform(-6, 6) * (rng.random() > 0.1)
+        nu = nnls(M, d)
+        assert (nu >= 0).all()
+        best = np.linalg.norm(M @ scipy_nnls(M, d)[0] - d)
+        assert np.linalg.norm(M @ nu - d) <= best + 1e-11 * np.linalg.norm(d)

@@ -17,17 +17,47 @@ accepts the fused QP where it is below `CERTIFICATE_TOL`, whatever a reference s
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import nnls
 
 #: the largest certificate residual (relative to the problem's scale) validation accepts
 CERTIFICATE_TOL = 1e-9
+
+
+def nnls(M: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """``ν: (a,)`` = argmin over ``ν >= 0`` of ``‖M ν − d‖`` for a small ``M: (m, a)`` (Lawson–Hanson's active set).
+
+    Here rather than scipy.optimize's: importing that costs 0.45 s, a third of a filter's cold set-up."""
+    m, a = M.shape
+    nu, P = np.zeros(a), np.zeros(a, dtype=bool)
+    w = M.T @ d  # the dual: in the units of M·d, as its tolerance
+    tol = 10 * np.finfo(float).eps * max(m, a) * float(np.abs(M).sum(0).max(initial=0.0)) * float(np.abs(d).max())
+    for _ in range(3 * a + 3):
+        if P.all() or w[~P].max() <= tol:
+            break
+        P[np.flatnonzero(~P)[np.argmax(w[~P])]] = True
+        while True:
+            s = np.zeros(a)
+            s[P] = np.linalg.lstsq(M[:, P], d, rcond=None)[0]
+            if (s[P] > 0).all():
+                break
+            neg = np.flatnonzero(P & (s <= 0))  # step back to where the first of these reaches 0; it leaves
+            ratio = nu[neg] / np.maximum(nu[neg] - s[neg], 1e-300)
+            nu = nu + ratio.min() * (s - nu)
+            P[neg[np.argmin(ratio)]] = False
+            P &= nu > 0
+            nu[~P] = 0.0
+            if not P.any():
+                s = nu
+                break
+        nu = s
+        w = M.T @ (d - M @ nu)
+    return nu
 
 
 def _stationarity(d: np.ndarray, G: np.ndarray) -> float:
     """``min over ν >= 0 of ‖d − Gᵀν‖`` (``G: (a, m)`` the active constraints' inward normals)."""
     if not len(G):
         return float(np.abs(d).max(initial=0.0))
-    nu, _ = nnls(G.T, d)
+    nu = nnls(G.T, d)
     return float(np.abs(d - G.T @ nu).max(initial=0.0))
 
 
