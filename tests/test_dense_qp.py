@@ -251,7 +251,7 @@ def test_fused_closed_forms_apply_the_policies(policy, rho):
 
 
 # the fast relaxed path (one-row certificate, PDAS stage 1, warm-started stage 2) against Goldfarb-Idnani alone
-_GI_ONLY = {"hocbf_box_infeasible(m, q, A, b, lb, ub) ? 2 : ": "",
+_GI_ONLY = {"int status = infeasible ? 2 : hocbf_dense_hard(": "int status = hocbf_dense_hard(",
             "int pdas = hocbf_dense_pdas(m, q, An, bn, lb, ub, k, eps, u, bs, V, 0);": "int pdas = 3;"}
 
 

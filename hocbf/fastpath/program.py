@@ -309,7 +309,8 @@ def emit_body(program: Program, outputs: Sequence[Scalar], lang: str, load: Call
 
     A variable that divides two or more statements is inverted once, and those divide by multiplying: the chain
     rule divides by a norm again and again (``x/r``, ``ẋ/r``, ``(x·ẋ)/r``…), and a division costs several
-    multiplications. ``a·(1/d)`` is within an ulp of ``a/d``, with the same infinities and NaNs."""
+    multiplications. A constant divisor is a product by its inverse (exact for a power of two). ``a·(1/d)`` is
+    within an ulp of ``a/d``, with the same infinities and NaNs."""
     names: dict[int, str] = {}
     lines = []
     live = program.live(outputs)
@@ -324,6 +325,8 @@ def emit_body(program: Program, outputs: Sequence[Scalar], lang: str, load: Call
         name = names[k] = f"{prefix}{k}"
         if op == "in":
             expr = load(*args)  # type: ignore[arg-type]
+        elif op == "div" and _is_const(args[1]) and args[1] != 0 and math.isfinite(1.0 / args[1]):
+            expr = f"({_fmt(args[0], names, lang)} * {_fmt(1.0 / args[1], names, lang)})"
         elif op == "div" and isinstance(args[1], Var) and divides[args[1].k] > 1:
             d = args[1].k
             if d not in inverted:

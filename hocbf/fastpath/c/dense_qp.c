@@ -116,14 +116,15 @@ static int hocbf_gi(int n, int nc, const double *C, const double *d, const doubl
     int limit = 8 * (n + nc) + 16;
     for (int it = 0; it < limit;) {
         int p = -1;
-        double worst = -tol;
+        double worst = -tol, sv[HOCBF_QP_MAXC];
+        /* the normalized slacks first, a loop without a branch (a zero row's is 0 or NaN: never picked) */
         for (int j = 0; j < nc; ++j) {
-            if (in[j] || norm[j] == 0) continue;
             double s = -d[j];
             for (int i = 0; i < n; ++i) s += C[j * n + i] * x[i];
-            s *= inv[j];
-            if (s < worst) { worst = s; p = j; }
+            sv[j] = s * inv[j];
         }
+        for (int j = 0; j < nc; ++j)
+            if (!in[j] && sv[j] < worst) { worst = sv[j]; p = j; }
         if (p < 0) return 0;
         const double *cp = C + p * n;
         double lp = 0.0;
@@ -359,20 +360,27 @@ static int hocbf_dense_stage1(int m, int q, const double *k, const double *An, c
 }
 
 /* whether one row alone cannot hold in the box, clearly (max over the box of a·u below b by more than
-   1e-9 of the row's scale): a certificate of infeasibility that spares the hard QP (else it decides) */
-static int hocbf_box_infeasible(int m, int q, const double *A, const double *b, const double *lb, const double *ub) {
+   1e-9 of the row's scale): a certificate of infeasibility that spares the hard QP (else it decides).
+   ``wide``: whether some row's largest entry lies outside [1e-100, 1e100] (`hocbf_dense_scale` then scales
+   them), found in the same pass over the rows */
+static int hocbf_box_infeasible(int m, int q, const double *A, const double *b, const double *lb, const double *ub,
+                                int *wide) {
+    int infeasible = 0, out = 0;
     for (int j = 0; j < q; ++j) {
-        double best = 0.0, size = fabs(b[j]);
+        double best = 0.0, size = fabs(b[j]), amax = 0.0;
         for (int i = 0; i < m; ++i) {
             /* max(a·lb, a·ub) without a branch on the sign of a (unpredictable); 0 for a = 0 (0·inf is NaN) */
             double a = A[j * m + i], hi = a * ub[i], lo = a * lb[i], v = hi > lo ? hi : lo;
             v = (a > 0 || a < 0) ? v : 0.0;
             best += v;
             size += fabs(v);
+            amax = fabs(a) > amax ? fabs(a) : amax;  /* a NaN entry is passed over, as hocbf_fmax does */
         }
-        if (isfinite(best) && b[j] - best > 1e-9 * (1.0 + size)) return 1;
+        infeasible |= isfinite(best) && b[j] - best > 1e-9 * (1.0 + size);
+        out |= amax > 0 && isfinite(amax) && (amax < 1e-100 || amax > 1e100);
     }
-    return 0;
+    *wide = out;
+    return infeasible;
 }
 
 /* whether some row's largest entry lies outside [1e-100, 1e100]; if so, every row into As, bs, those rows scaled
@@ -401,9 +409,11 @@ __attribute__((unused)) static int hocbf_dense_qp(int m, int q, const double *k,
     double A_scaled[HOCBF_QP_MAXQ * HOCBF_QP_MAXM], b_scaled[HOCBF_QP_MAXQ];
     int V[HOCBF_QP_MAXQ], warm;
     signed char bs[HOCBF_QP_MAXM];
-    const int scaled = hocbf_dense_scale(m, q, A_raw, b_raw, A_scaled, b_scaled);
+    int wide, infeasible = hocbf_box_infeasible(m, q, A_raw, b_raw, lb, ub, &wide);
+    const int scaled = wide && hocbf_dense_scale(m, q, A_raw, b_raw, A_scaled, b_scaled);
     const double *A = scaled ? A_scaled : A_raw, *b = scaled ? b_scaled : b_raw;
-    int status = hocbf_box_infeasible(m, q, A, b, lb, ub) ? 2 : hocbf_dense_hard(m, q, k, A, b, lb, ub, u, 0, 0);
+    if (scaled) infeasible = hocbf_box_infeasible(m, q, A, b, lb, ub, &wide);
+    int status = infeasible ? 2 : hocbf_dense_hard(m, q, k, A, b, lb, ub, u, 0, 0);
     if (status == 2) {
         for (int j = 0; j < q; ++j) {  /* rows of unit normal; a zero row keeps its b */
             double v = 0.0;
