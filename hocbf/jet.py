@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 from torch.func import grad, jvp, vjp
+from torch.overrides import TorchFunctionMode
 
 from .barrier import Barrier
 from .errors import CastWarning
@@ -96,9 +97,64 @@ def _along_drift(level: Level, f: Fn) -> Level:
     return next_level
 
 
+class NormAsSqrt(TorchFunctionMode):
+    """The 2-norms of user code as ``sqrt(Σ x²)``, 0 with zero derivatives at the zero vector (torch's subgradient).
+
+    In torch 2.13 the gradient of a second-order forward derivative of ``linalg.vector_norm`` fails ("one of the
+    variables needed for gradient computation has been modified by an inplace operation"), so a barrier of
+    relative degree >= 3 written with ``torch.linalg.norm`` (or ``Tensor.norm``) could not be differentiated.
+    `levels` runs ``h`` under this mode from the third order on, and ``f`` from the fourth."""
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):  # noqa: ANN001, ANN204 - torch's protocol
+        kwargs = kwargs or {}
+        if func in _NORMS:
+            out = _sqrt_norm(func, args, kwargs)
+            if out is not None:
+                return out
+        return func(*args, **kwargs)
+
+
+#: name of the order argument and its default, per norm function (``(x, ord/p, dim, keepdim)`` positionally)
+_NORMS = {torch.linalg.norm: ("ord", None), torch.linalg.vector_norm: ("ord", 2), torch.norm: ("p", "fro"),
+          Tensor.norm: ("p", "fro"), torch.ops.aten.linalg_vector_norm.default: ("ord", 2)}  # the last: the fast
+# path's functional graphs of user code
+
+
+def _sqrt_norm(func: Callable, args: tuple, kwargs: dict) -> Tensor | None:
+    """``sqrt(Σ x²)`` for a 2-norm (or Frobenius) call of ``func``, else None (another order, complex, out=/dtype=)."""
+    names = (_NORMS[func][0], "dim", "keepdim")
+    kwargs = {k: v for k, v in kwargs.items() if not (k in ("dtype", "out") and v is None)}  # Tensor.norm passes them
+    if len(args) > 4 or set(kwargs) - set(names) or not isinstance(args[0], Tensor):
+        return None
+    x, bound = args[0], dict(zip(names, args[1:]), **kwargs)
+    order, dim, keepdim = bound.get(names[0], _NORMS[func][1]), bound.get("dim"), bool(bound.get("keepdim", False))
+    if not x.is_floating_point() or order not in (None, 2, 2.0, "fro"):
+        return None
+    if func is torch.linalg.norm and order == 2 and not (isinstance(dim, int) or (dim is None and x.dim() == 1)):
+        return None  # the spectral norm of a matrix
+    if isinstance(dim, (list, tuple)) and not dim:
+        dim = None  # aten's "every dimension"
+    s = (x * x).sum(dim=dim, keepdim=keepdim) if dim is not None else (x * x).sum()
+    positive = s > 0
+    return torch.where(positive, torch.sqrt(torch.where(positive, s, torch.ones_like(s))), torch.zeros_like(s))
+
+
+def _norms_as_sqrt(fn: Fn) -> Fn:
+    """``fn`` run under `NormAsSqrt`."""
+    def run(x: Tensor, t: Tensor) -> Tensor:
+        with NormAsSqrt():
+            return fn(x, t)
+
+    return run
+
+
 def levels(system: System, barrier: Barrier, order: int) -> Level:
     """Batched ``(x: (B, n), t: (B,)) → (h, ḣ, …, h^(order-1))``, each ``(B,)``, along the drift."""
     f, h = like_state(system.f, f"{system.name}.f"), like_state(barrier.h, f"{barrier.name}.h")
+    if order >= 3:  # h under two forward derivatives and a gradient; f one fewer (see NormAsSqrt)
+        h = _norms_as_sqrt(h)
+    if order >= 4:
+        f = _norms_as_sqrt(f)
     level: Level = lambda x, t: (h(x, t),)  # noqa: E731
     for _ in range(order - 1):
         level = _along_drift(level, f)
