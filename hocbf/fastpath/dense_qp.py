@@ -1,6 +1,6 @@
 """An exact dense QP in C (Goldfarb–Idnani dual active set), for the fused multi-row fast path.
 
-``DENSE_QP_C`` is the C of ``hocbf/fastpath/c/dense_qp.c`` (C99, no malloc, no globals, needs ``<math.h>``)
+``DENSE_QP_C`` is the C of ``hocbf/fastpath/c/dense_qp.c`` (C99, no malloc, no globals, needs ``<math.h>`` and ``<stdint.h>``)
 after the ``#define`` lines of `DEFINES` (the constants shared with Python); it defines
 
     static int hocbf_dense_qp(int m, int q, const double *k, const double *A, const double *b,

@@ -1,7 +1,7 @@
-/* The exact dense QP (hocbf/fastpath/dense_qp.py, which documents it): Goldfarb-Idnani dual active set and
-   a primal-dual active set for least-violation's stage 1. C99, no malloc, no globals, needs <math.h>.
-   dense_qp.py writes the constants shared with Python before it: HOCBF_QP_MAXM, HOCBF_QP_MAXQ, the policy
-   codes HOCBF_QP_LEAST_VIOLATION, HOCBF_QP_SLACK, HOCBF_QP_RAISE, and hocbf.qp's HOCBF_QP_LV_EPS and
+/* The exact dense QP (hocbf/fastpath/dense_qp.py, which documents it): Goldfarb-Idnani dual active set and a
+   primal-dual active set for least-violation's stage 1. C99, no malloc, no globals, needs <math.h> and
+   <stdint.h>. dense_qp.py writes the constants shared with Python before it: HOCBF_QP_MAXM, HOCBF_QP_MAXQ, the
+   policy codes HOCBF_QP_LEAST_VIOLATION, HOCBF_QP_SLACK, HOCBF_QP_RAISE, and hocbf.qp's HOCBF_QP_LV_EPS and
    HOCBF_QP_REFINE. */
 #define HOCBF_QP_MAXN (HOCBF_QP_MAXM + HOCBF_QP_MAXQ)
 #define HOCBF_QP_MAXC (HOCBF_QP_MAXQ + 2 * HOCBF_QP_MAXN)
@@ -271,6 +271,7 @@ static int hocbf_dense_pdas(int m, int q, const double *An, const double *bn, co
         for (int i = 0; i < m; ++i) v -= An[j * m + i] * u[i];
         V[j] = v > 0;
     }
+    uint64_t seen[8];  /* hashes of the last sets */
     for (int it = 0; it < 4 * (m + q) + 8; ++it) {
         for (int a = 0; a < m; ++a) {
             for (int e = 0; e < m; ++e) H[a][e] = a == e ? eps : 0.0;
@@ -333,6 +334,14 @@ static int hocbf_dense_pdas(int m, int q, const double *An, const double *bn, co
                 if (!bs[i] && fabs(g[i]) > tol) return 3;
             return 0;
         }
+        /* a cycle: the sets (V, bs) of an iteration met again; the caller's Goldfarb–Idnani then decides at once,
+           instead of after 4 (m + q) + 8 iterations (the 8% of a 26-row problem's relaxed states that cycle) */
+        uint64_t key = 1469598103934665603u;
+        for (int j = 0; j < q; ++j) key = (key ^ (uint64_t)(V[j] + 1)) * 1099511628211u;
+        for (int i = 0; i < m; ++i) key = (key ^ (uint64_t)(bs[i] + 2)) * 1099511628211u;
+        for (int s = 0; s < 8 && s < it; ++s)
+            if (seen[s] == key) return 3;
+        seen[it % 8] = key;
     }
     return 3;
 }
