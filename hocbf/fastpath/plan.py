@@ -178,8 +178,11 @@ def _trace_step(source: SafetyFilter, inputs: dict[str, int], params: RunTimePar
     if not given:
         try:
             return trace(step_function(source, list(inputs), params, functional), inputs, outputs), inputs
-        except TraceError:
-            pass
+        except TraceError as exc:
+            # in-place code (autodiff of it gives as_strided views): the controller in torch would fail the same
+            # way, and the functional attempt, which build_kernel makes next, tries both (0.8 s saved per build)
+            if not functional and "aten.as_strided" in str(exc):
+                raise
     inputs = {**inputs, "k": source.system.control_dim}
     return trace(step_function(source, list(inputs), params, functional), inputs, outputs), inputs
 
