@@ -114,10 +114,10 @@ class NormAsSqrt(TorchFunctionMode):
         return func(*args, **kwargs)
 
 
-#: name of the order argument and its default, per norm function (``(x, ord/p, dim, keepdim)`` positionally)
+#: name of the order argument and its default, per norm function (``(x, ord/p, dim, keepdim)`` positionally);
+#: the aten op is what the fast path's functional graphs of user code call
 _NORMS = {torch.linalg.norm: ("ord", None), torch.linalg.vector_norm: ("ord", 2), torch.norm: ("p", "fro"),
-          Tensor.norm: ("p", "fro"), torch.ops.aten.linalg_vector_norm.default: ("ord", 2)}  # the last: the fast
-# path's functional graphs of user code
+          Tensor.norm: ("p", "fro"), torch.ops.aten.linalg_vector_norm.default: ("ord", 2)}
 
 
 def _sqrt_norm(func: Callable, args: tuple, kwargs: dict) -> Tensor | None:

@@ -7,6 +7,7 @@ object arrays of them compute (and record) elementwise and matrix arithmetic.
 from __future__ import annotations
 
 import math
+import sys
 from collections.abc import Callable, Sequence
 from contextlib import contextmanager
 from typing import Iterator, Union
@@ -325,7 +326,8 @@ def emit_body(program: Program, outputs: Sequence[Scalar], lang: str, load: Call
         name = names[k] = f"{prefix}{k}"
         if op == "in":
             expr = load(*args)  # type: ignore[arg-type]
-        elif op == "div" and _is_const(args[1]) and args[1] != 0 and math.isfinite(1.0 / args[1]):
+        elif op == "div" and _is_const(args[1]) and args[1] != 0 and abs(1.0 / args[1]) >= sys.float_info.min:
+            # (an inverse that is subnormal or 0 would lose digits: such a constant keeps its division)
             expr = f"({_fmt(args[0], names, lang)} * {_fmt(1.0 / args[1], names, lang)})"
         elif op == "div" and isinstance(args[1], Var) and divides[args[1].k] > 1:
             d = args[1].k
